@@ -1,0 +1,224 @@
+"""Typed configuration of the training recipe, loaded through OmegaConf structured configs.
+
+``load_cfg(yaml_path, argv)`` merges, in order: the dataclass schema (:class:`ExperimentCfg`), the
+recipe YAML, an optional per-backend overlay (``<yaml stem>.<backend>.yaml`` beside it, e.g. the
+paper-scale settings for ``backend=warp``) and the command-line dotlist
+(``backend=warp robots=[go2,g1] env.num_envs=4096 loss.clip_epsilon=0.1``). Unknown keys, wrong
+types and bad values raise :class:`ConfigError` with a one-line message.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from activeid.randomization import RandomizationCfg
+
+BACKENDS = ("mujoco", "warp")
+
+
+class ConfigError(ValueError):
+    """A configuration is invalid (unknown key, wrong type, bad value)."""
+
+
+@dataclass
+class EnvSectionCfg:
+    """``env``: the environment (mirrors :class:`activeid.envs.EnvCfg`)."""
+
+    num_envs: int = 8
+    episode_length_s: float = 20.0
+    alive_reward: float = 0.0
+    init_joint_noise: float = 0.0
+    max_joint_velocity: float = 1000.0
+
+
+@dataclass
+class PolicyCfg:
+    """``policy``: URMA policy and critic sizes."""
+
+    num_slots: int = 64
+    joint_latent_dim: int = 4
+    core_hidden: list[int] = field(default_factory=lambda: [256, 128])
+    decoder_hidden: int = 64
+    init_std: float = 1.0
+    critic_privileged: bool = False
+
+
+@dataclass
+class IdentifierCfg:
+    """``identifier``: GRU identification network sizes."""
+
+    num_slots: int = 64
+    joint_latent_dim: int = 4
+    encoder_hidden: int = 256
+    gru_hidden: int = 256
+    decoder_hidden: int = 128
+
+
+@dataclass
+class RewardCfg:
+    """``reward``: identification reward r_id = (exp(-L_joint/tau) + exp(-L_general/tau)) / 2."""
+
+    temperature: float = 0.1
+
+
+@dataclass
+class LossCfg:
+    """``loss``: PPO and identification loss settings (authors' PPO defaults)."""
+
+    gamma: float = 0.99
+    lmbda: float = 0.9
+    clip_epsilon: float = 0.1
+    entropy_coef: float = 0.0
+    critic_coef: float = 1.0
+    identification_coef: float = 1.0
+    ppo_epochs: int = 10
+    num_minibatches: int = 16
+    normalize_advantage: bool = True
+
+
+@dataclass
+class CollectorCfg:
+    """``collector``: rollout length and budget."""
+
+    rollout_steps: int = 32
+    total_frames: int = 200_000
+    run_iterations: int = 0
+    """Stop after this many iterations in this invocation (0: run to ``total_frames``); splits a
+    run into resumable chunks (e.g. one per 10-minute device call)."""
+
+
+@dataclass
+class OptimCfg:
+    """``optim``: Adam with a linearly annealed learning rate and gradient clipping."""
+
+    lr: float = 4e-4
+    anneal_lr: bool = True
+    max_grad_norm: float = 5.0
+
+
+@dataclass
+class LoggerCfg:
+    """``logger``: TorchRL logger (``csv``, ``tensorboard`` or empty for none) and run folder."""
+
+    backend: str = "csv"
+    log_dir: str = "runs"
+    exp_name: str = "ppo_active_id"
+    progress_bar: bool = True
+
+
+@dataclass
+class CheckpointCfg:
+    """``checkpoint``: every ``every`` iterations and on SIGINT/SIGTERM (atomic writes)."""
+
+    every: int = 10
+    keep_last: bool = True
+
+
+@dataclass
+class EvalCfg:
+    """``eval``: held-out evaluation (``recipes/evaluate.py``)."""
+
+    num_embodiments: int = 8
+    seed: int = 10_000
+    baseline_iterations: int = 20
+    sine_frequency_hz: float = 1.0
+
+
+@dataclass
+class ExperimentCfg:
+    """The whole recipe configuration."""
+
+    backend: str = "mujoco"
+    device: str = "cpu"
+    seed: int = 0
+    robots: list[str] = field(default_factory=lambda: ["go2", "anymal_c", "g1", "t1"])
+    resume: str = ""
+    checkpoint_path: str = ""
+    compile: bool = False
+    env: EnvSectionCfg = field(default_factory=EnvSectionCfg)
+    randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
+    policy: PolicyCfg = field(default_factory=PolicyCfg)
+    identifier: IdentifierCfg = field(default_factory=IdentifierCfg)
+    reward: RewardCfg = field(default_factory=RewardCfg)
+    loss: LossCfg = field(default_factory=LossCfg)
+    collector: CollectorCfg = field(default_factory=CollectorCfg)
+    optim: OptimCfg = field(default_factory=OptimCfg)
+    logger: LoggerCfg = field(default_factory=LoggerCfg)
+    checkpoint: CheckpointCfg = field(default_factory=CheckpointCfg)
+    eval: EvalCfg = field(default_factory=EvalCfg)
+
+
+def _one_line(err: Exception) -> str:
+    message = " ".join(str(err).split("\n")[0].split())
+    key = getattr(err, "full_key", None)
+    return f"{key}: {message}" if key and key not in message else message
+
+
+def validate(cfg: DictConfig) -> None:
+    """Check values that types alone cannot (raises :class:`ConfigError`)."""
+    from activeid.robots import ROBOT_NAMES
+
+    if cfg.backend not in BACKENDS:
+        raise ConfigError(f"backend={cfg.backend!r} is not valid; choose one of: {', '.join(BACKENDS)}")
+    if not cfg.robots:
+        raise ConfigError("robots must name at least one robot")
+    for r in cfg.robots:
+        if r not in ROBOT_NAMES and not str(r).endswith(".xml"):
+            raise ConfigError(f"unknown robot {r!r}; known robots: {', '.join(ROBOT_NAMES)} (or an MJCF .xml path)")
+    if cfg.env.num_envs < len(cfg.robots):
+        raise ConfigError(f"env.num_envs={cfg.env.num_envs} must be at least the number of robots ({len(cfg.robots)})")
+    if cfg.env.num_envs % cfg.loss.num_minibatches and cfg.loss.num_minibatches > cfg.env.num_envs:
+        raise ConfigError("loss.num_minibatches must not exceed env.num_envs (minibatches are groups of envs)")
+    positive = {
+        "collector.rollout_steps": cfg.collector.rollout_steps,
+        "collector.total_frames": cfg.collector.total_frames,
+        "loss.ppo_epochs": cfg.loss.ppo_epochs,
+        "loss.num_minibatches": cfg.loss.num_minibatches,
+        "optim.lr": cfg.optim.lr,
+        "reward.temperature": cfg.reward.temperature,
+        "checkpoint.every": cfg.checkpoint.every,
+    }
+    for name, value in positive.items():
+        if value <= 0:
+            raise ConfigError(f"{name}={value} must be > 0")
+    if cfg.logger.backend not in ("csv", "tensorboard", ""):
+        raise ConfigError(f"logger.backend={cfg.logger.backend!r}; choose csv, tensorboard or '' (none)")
+    try:
+        RandomizationCfg(**OmegaConf.to_container(cfg.randomization, resolve=True))
+    except ValueError as err:
+        raise ConfigError(_one_line(err)) from err
+
+
+def load_cfg(yaml_path: str | Path | None, argv: list[str] | None = None) -> DictConfig:
+    """Load the recipe configuration: schema <- YAML <- backend overlay <- CLI dotlist.
+
+    Args:
+        yaml_path: The recipe YAML (None: schema defaults only).
+        argv: Command-line ``key=value`` items.
+
+    Raises:
+        ConfigError: Unknown key, wrong type or invalid value (one-line message).
+    """
+    argv = list(argv or [])
+    try:
+        cfg = OmegaConf.structured(ExperimentCfg)
+        cli = OmegaConf.from_dotlist(argv)
+        layers: list[Any] = []
+        if yaml_path is not None:
+            layers.append(OmegaConf.load(yaml_path))
+        backend = cli.get("backend", layers[0].get("backend") if layers else None) or cfg.backend
+        if yaml_path is not None:
+            overlay = Path(yaml_path).with_suffix(f".{backend}.yaml")
+            if overlay.is_file():
+                layers.append(OmegaConf.load(overlay))
+        cfg = OmegaConf.merge(cfg, *layers, cli)
+    except OmegaConfBaseException as err:
+        raise ConfigError(_one_line(err)) from err
+    validate(cfg)
+    OmegaConf.set_readonly(cfg, True)
+    return cfg

@@ -1,0 +1,218 @@
+"""URMA embodiment descriptions: the field layout, their normalization, and how they are computed.
+
+A description is what URMA networks read about a robot, and what the identifier predicts.
+
+* The **joint description** (one row per joint, width :data:`JOINT_DESCRIPTION_DIM`) holds the
+  paper's joint-level list: joint position (anchor) and axis relative to the trunk, the child
+  link's mass, principal inertia and COM relative to the trunk, the number of direct child joints,
+  the nominal position, max torque and velocity, damping, rotor inertia (armature), stiction
+  (frictionloss), stiffness and the range of motion.
+* The **general description** (width :data:`GENERAL_DESCRIPTION_DIM`) holds the PD gains kp and
+  kd, the action scaling factor, total mass, the robot's dimensions (length, width, height of the
+  bounding box of its collision geometry and joint anchors) and the trunk's mass, principal
+  inertia and COM.
+
+Every kinematic quantity is taken at the *nominal pose* (trunk at the origin with identity
+orientation, joints at their nominal positions) in the trunk frame. The same code computes the
+nominal descriptions (policy inputs) and the true ones (identification targets).
+
+Normalization is affine and the same for every robot: ``normalized = (physical - offset) / scale``,
+except for masses and inertias of links, which span orders of magnitude and are normalized in
+log10: ``normalized = (log10(physical) - offset) / scale`` (units marked ``log10`` below).
+The constants map the default extreme randomization ranges to roughly [-1, 1], so that the
+identification MSE weighs every field alike. (The authors' URMA code uses fixed divisors in the
+same spirit, e.g. torque / 800 - 1; ours are tighter because they double as regression targets.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+#: Joint-level fields in order: (name, width, offset, scale, unit).
+JOINT_FIELDS: tuple[tuple[str, int, float, float, str], ...] = (
+    ("position", 3, 0.0, 0.5, "m"),
+    ("axis", 3, 0.0, 1.0, "1"),
+    ("mass", 1, 0.0, 1.5, "log10 kg"),
+    ("com", 3, 0.0, 0.5, "m"),
+    ("inertia", 3, -2.5, 2.0, "log10 kg m^2"),
+    ("num_children", 1, 1.0, 1.0, "1"),
+    ("nominal_position", 1, 0.0, 3.1416, "rad"),
+    ("max_torque", 1, 150.0, 150.0, "N m"),
+    ("max_velocity", 1, 22.5, 22.5, "rad/s"),
+    ("damping", 1, 2.5, 2.5, "N m s/rad"),
+    ("rotor_inertia", 1, 0.0075, 0.0075, "kg m^2"),
+    ("stiction", 1, 1.5, 1.5, "N m"),
+    ("stiffness", 1, 5.0, 5.0, "N m/rad"),
+    ("range", 2, 0.0, 3.1416, "rad"),
+)
+#: General fields in order: (name, width, offset, scale, unit).
+GENERAL_FIELDS: tuple[tuple[str, int, float, float, str], ...] = (
+    ("kp", 1, 60.0, 60.0, "N m/rad"),
+    ("kd", 1, 1.5, 1.5, "N m s/rad"),
+    ("action_scale", 1, 0.5, 0.5, "rad"),
+    ("total_mass", 1, 50.0, 50.0, "kg"),
+    ("dimensions", 3, 0.75, 0.75, "m"),
+    ("trunk_mass", 1, 20.0, 20.0, "kg"),
+    ("trunk_inertia", 3, -0.5, 1.0, "log10 kg m^2"),
+    ("trunk_com", 3, 0.0, 0.1, "m"),
+)
+
+
+def _slices(fields: tuple[tuple[str, int, float, float, str], ...]) -> dict[str, slice]:
+    out, start = {}, 0
+    for name, width, *_ in fields:
+        out[name] = slice(start, start + width)
+        start += width
+    return out
+
+
+JOINT_SLICES: dict[str, slice] = _slices(JOINT_FIELDS)
+"""Field name -> columns of the joint description."""
+GENERAL_SLICES: dict[str, slice] = _slices(GENERAL_FIELDS)
+"""Field name -> columns of the general description."""
+JOINT_DESCRIPTION_DIM: int = sum(f[1] for f in JOINT_FIELDS)
+GENERAL_DESCRIPTION_DIM: int = sum(f[1] for f in GENERAL_FIELDS)
+JOINT_UNITS: dict[str, str] = {f[0]: f[4].removeprefix("log10 ") for f in JOINT_FIELDS}
+GENERAL_UNITS: dict[str, str] = {f[0]: f[4].removeprefix("log10 ") for f in GENERAL_FIELDS}
+
+
+def _affine(
+    fields: tuple[tuple[str, int, float, float, str], ...],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    offset = torch.cat([torch.full((w,), o, dtype=torch.float64) for _, w, o, _, _ in fields])
+    scale = torch.cat([torch.full((w,), s, dtype=torch.float64) for _, w, _, s, _ in fields])
+    log = torch.cat([torch.full((w,), u.startswith("log10"), dtype=torch.bool) for _, w, _, _, u in fields])
+    return offset, scale, log
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Map between physical and normalized descriptions (last dimension = fields).
+
+    Attributes:
+        offset: ``(D,)`` physical value (or its log10) that maps to 0.
+        scale: ``(D,)`` physical distance (or log10 ratio) that maps to 1.
+        log: ``(D,)`` bool: the column is normalized in log10.
+    """
+
+    offset: torch.Tensor
+    scale: torch.Tensor
+    log: torch.Tensor
+
+    def normalize(self, physical: torch.Tensor) -> torch.Tensor:
+        """Physical ``(..., D)`` -> normalized ``(..., D)``."""
+        log = self.log.to(physical.device)
+        x = torch.where(log, torch.log10(physical.clamp_min(1e-9)), physical)
+        return (x - self.offset.to(physical)) / self.scale.to(physical)
+
+    def denormalize(self, normalized: torch.Tensor) -> torch.Tensor:
+        """Normalized ``(..., D)`` -> physical ``(..., D)``."""
+        x = normalized * self.scale.to(normalized) + self.offset.to(normalized)
+        log = self.log.to(normalized.device)
+        return torch.where(log, torch.pow(10.0, x.clamp(max=6.0)), x)
+
+
+JOINT_NORMALIZER = Normalizer(*_affine(JOINT_FIELDS))
+GENERAL_NORMALIZER = Normalizer(*_affine(GENERAL_FIELDS))
+
+
+# --- computing descriptions -------------------------------------------------------------------
+
+_SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX = 2, 3, 4, 5, 6  # mjtGeom values
+
+
+def _geom_world_half_extents(
+    geom_type: torch.Tensor, size: torch.Tensor, rot: torch.Tensor
+) -> torch.Tensor:
+    """Half extents ``(N, G, 3)`` along the trunk axes of primitive geoms with orientation ``rot``.
+
+    This is each geom's exact axis-aligned bounding box (its support function along the axes),
+    not the box around the geom's own bounding box: rotating ``[r, r, r]`` would overestimate a
+    sphere's extent by up to ``(sqrt(3) - 1) r``, which lifted the spawn height of robots with
+    rotated foot spheres (MuJoCo size convention: sphere ``r``; capsule, cylinder ``r, h``).
+    """
+    r, h = size[..., 0:1], size[..., 1:2]
+    axis = rot[..., :, 2]  # (N, G, 3) the geom's z axis
+    box = torch.einsum("ngab,ngb->nga", rot.abs(), size)
+    ellipsoid = torch.einsum("ngab,ngb->nga", rot * rot, size * size).sqrt()
+    capsule = axis.abs() * h + r
+    cylinder = axis.abs() * h + r * (1.0 - axis * axis).clamp_min(0.0).sqrt()
+    t = geom_type.expand(size.shape[:-1])[..., None]
+    ext = torch.where(t == _ELLIPSOID, ellipsoid, box)
+    ext = torch.where(t == _CYLINDER, cylinder, ext)
+    ext = torch.where(t == _CAPSULE, capsule, ext)
+    return torch.where(t == _SPHERE, r.expand_as(box), ext)
+
+
+def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+@dataclass(frozen=True)
+class Descriptions:
+    """Physical-unit descriptions of a batch of embodiments.
+
+    Attributes:
+        joint: ``(N, J, Dj)`` joint descriptions (columns :data:`JOINT_SLICES`).
+        general: ``(N, Dg)`` general descriptions (columns :data:`GENERAL_SLICES`).
+        spawn_height: ``(N,)`` trunk height (m) at which the lowest collision geom touches the
+            floor at the nominal pose with identity trunk orientation.
+        bbox_min: ``(N, 3)`` lower corner of the bounding box in the trunk frame (m).
+    """
+
+    joint: torch.Tensor
+    general: torch.Tensor
+    spawn_height: torch.Tensor
+    bbox_min: torch.Tensor
+
+
+def describe(robot: "RobotModel", sample: "EmbodimentSample", truth: "TensorDict") -> Descriptions:  # noqa: F821, UP037
+    """Compute the physical descriptions of sampled embodiments.
+
+    Args:
+        robot: The robot's :class:`~activeid.robots.model.RobotModel`.
+        sample: ``[N]`` sampled (or nominal) embodiments.
+        truth: Their ground truth from :meth:`activeid.ground_truth.GroundTruth.compute`
+            (supplies the nominal-pose body frames and the total mass).
+
+    Returns:
+        The :class:`Descriptions` (float64).
+    """
+    body_rot, body_pos = truth["body_rot"], truth["body_pos"]  # (N, B, 3, 3), (N, B, 3)
+    jb = torch.as_tensor(robot.joint_body)
+    rot_j, pos_j = body_rot[:, jb], body_pos[:, jb]
+    jnt_pos = robot.nominal["jnt_pos"]
+    anchor = pos_j + torch.einsum("njab,jb->nja", rot_j, jnt_pos)
+    axis = torch.einsum("njab,njb->nja", rot_j, sample.jnt_axis)
+    axis = axis / axis.norm(dim=-1, keepdim=True)
+    com = pos_j + torch.einsum("njab,njb->nja", rot_j, sample.body_ipos[:, jb])
+    n, nj = anchor.shape[:2]
+    children = torch.as_tensor(robot.num_children, dtype=torch.float64).expand(n, nj)
+    joint = torch.cat([
+        anchor, axis, sample.body_mass[:, jb, None], com, sample.body_inertia[:, jb],
+        children[..., None], sample.nominal_position[..., None], sample.max_torque[..., None],
+        sample.max_velocity[..., None], sample.damping[..., None], sample.rotor_inertia[..., None],
+        sample.stiction[..., None], sample.stiffness[..., None], sample.jnt_range,
+    ], dim=-1)
+
+    collider = torch.as_tensor(robot.geom_is_collider)
+    gb = torch.as_tensor(robot.geom_body)[collider]
+    g_rot = body_rot[:, gb] @ _quat_to_matrix(robot.nominal["geom_quat"][collider])
+    g_pos = body_pos[:, gb] + torch.einsum("ngab,ngb->nga", body_rot[:, gb], sample.geom_pos[:, collider])
+    geom_type = robot.nominal["geom_type"][collider]
+    world_ext = _geom_world_half_extents(geom_type, sample.geom_size[:, collider], g_rot)
+    lo = torch.cat([(g_pos - world_ext), anchor], dim=1).amin(dim=1)
+    hi = torch.cat([(g_pos + world_ext), anchor], dim=1).amax(dim=1)
+    general = torch.cat([
+        sample.kp[:, None], sample.kd[:, None], sample.action_scale[:, None], truth["total_mass"],
+        hi - lo, sample.body_mass[:, :1], sample.body_inertia[:, 0], sample.body_ipos[:, 0],
+    ], dim=-1)
+    spawn = -(g_pos[..., 2] - world_ext[..., 2]).amin(dim=1)
+    return Descriptions(joint=joint, general=general, spawn_height=spawn, bbox_min=lo)

@@ -1,0 +1,385 @@
+"""`LeggedEnv`: the TorchRL env of active embodiment identification, over any physics backend.
+
+One env holds one or several robots (``robots=("go2", "anymal_c", "g1", "t1")``), its envs split
+among them in contiguous blocks, because URMA trains one set of weights across morphologies.
+Joint-wise tensors are zero-padded to the largest joint count ``J`` and come with a joint mask;
+each robot has its own simulator (:mod:`activeid.backends`) holding its block of envs.
+
+Every episode starts with a freshly sampled embodiment: a reset (TorchRL's ``"_reset"`` mask)
+re-samples only the reset rows, writes their model fields, computes their ground truth (Pinocchio)
+and descriptions, and places the robot at its nominal pose just above the floor. Episodes last
+``episode_length_s`` (truncation) unless the robot falls (termination: trunk below a fraction of
+its standing height, or tilted past a limit) or its simulation goes bad: a non-finite or exploding
+state, or an overflow of the simulator's buffers, terminates only that env, is counted under
+``("info", ...)`` and never leaks a NaN into an observation.
+
+The env's reward is an optional alive bonus (0 by default): the identification reward is computed
+outside the env (:mod:`activeid.modules`). Keys and shapes: :mod:`activeid.keys`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from activeid import keys
+from activeid.actuation import joint_targets, torque_speed_limits
+from activeid.descriptions import (
+    GENERAL_DESCRIPTION_DIM,
+    GENERAL_NORMALIZER,
+    JOINT_DESCRIPTION_DIM,
+    JOINT_NORMALIZER,
+    describe,
+)
+from activeid.envs.observations import general_state, joint_state, trunk_height_and_up
+from activeid.ground_truth import GroundTruth
+from activeid.randomization import EmbodimentSampler, RandomizationCfg
+from activeid.robots import get_robot
+from activeid.robots.builder import CONTROL_DT, SUBSTEPS
+from activeid.robots.model import RobotModel, load_robot_model
+
+
+@dataclass
+class EnvCfg:
+    """Configuration of :class:`LeggedEnv` (the recipe's ``env`` section mirrors it).
+
+    Attributes:
+        num_envs: Total number of envs N, split among ``robots``.
+        robots: Registered robot names or MJCF paths.
+        episode_length_s: Episode length before truncation (s); 20 s = 1000 control steps.
+        alive_reward: Reward per step while not terminated (0: the env gives no reward).
+        init_joint_noise: Uniform noise (rad) added to the nominal joint positions at reset.
+        max_joint_velocity: A state with any |qvel| above this (rad/s, m/s) counts as exploded.
+        randomization: Embodiment randomization ranges.
+    """
+
+    num_envs: int = 4
+    robots: Sequence[str] = ("go2",)
+    episode_length_s: float = 20.0
+    alive_reward: float = 0.0
+    init_joint_noise: float = 0.0
+    max_joint_velocity: float = 1000.0
+    randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
+
+
+@dataclass(eq=False)
+class _RobotBlock:
+    """One robot of the env: its rows, model, sampler, ground truth and backend."""
+
+    model: RobotModel
+    sampler: EmbodimentSampler
+    truth: GroundTruth
+    backend: object
+    rows: slice
+
+
+class LeggedEnv(EnvBase):
+    """Active embodiment identification env (see the module docstring).
+
+    Args:
+        cfg: The env configuration.
+        backend: ``"mujoco"`` (CPU MuJoCo) or ``"warp"`` (MuJoCo-Warp).
+        device: Torch device of the env and its backend (``"cuda"`` for warp on GPU).
+        seed: Seed of the env's generator (embodiments and initial states).
+        backend_options: Extra keyword arguments for the backend constructor.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        cfg: EnvCfg | None = None,
+        backend: str = "mujoco",
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+        backend_options: dict | None = None,
+    ) -> None:
+        from activeid.backends import get_backend
+
+        cfg = cfg or EnvCfg()
+        robots = list(cfg.robots)
+        if not robots:
+            raise ValueError("env.robots must name at least one robot")
+        if cfg.num_envs < len(robots):
+            raise ValueError(f"env.num_envs={cfg.num_envs} is smaller than the number of robots ({len(robots)})")
+        super().__init__(device=torch.device(device), batch_size=torch.Size([cfg.num_envs]))
+        self.cfg = cfg
+        self.num_envs = cfg.num_envs
+        self.backend_name = backend
+        backend_cls = get_backend(backend)
+        counts = [cfg.num_envs // len(robots) + (1 if k < cfg.num_envs % len(robots) else 0) for k in range(len(robots))]
+        self.blocks: list[_RobotBlock] = []
+        start = 0
+        for name, count in zip(robots, counts, strict=True):
+            model = load_robot_model(get_robot(name))
+            sim = backend_cls(model.mjmodel, count, device=self.device, **(backend_options or {}))
+            self.blocks.append(
+                _RobotBlock(model, EmbodimentSampler(model, cfg.randomization), GroundTruth(model), sim, slice(start, start + count))
+            )
+            start += count
+        self.max_joints = max(b.model.num_joints for b in self.blocks)
+        self.max_episode_steps = round(cfg.episode_length_s / CONTROL_DT)
+        self.robot_names = tuple(b.model.name for b in self.blocks)
+        self._init_buffers()
+        self._make_specs()
+        self._set_seed(seed)
+
+    # ----------------------------------------------------------------------------------- setup
+    def _init_buffers(self) -> None:
+        n, j, dev = self.num_envs, self.max_joints, self.device
+        f32 = torch.float32
+        self.robot_id = torch.zeros(n, dtype=torch.int64, device=dev)
+        self.joint_mask = torch.zeros(n, j, dtype=torch.bool, device=dev)
+        self.nominal_joint_desc = torch.zeros(n, j, JOINT_DESCRIPTION_DIM, dtype=f32, device=dev)
+        self.nominal_general_desc = torch.zeros(n, GENERAL_DESCRIPTION_DIM, dtype=f32, device=dev)
+        for k, b in enumerate(self.blocks):
+            nom = b.sampler.nominal(1)
+            d = describe(b.model, nom, b.truth.compute(nom))
+            jr = b.model.num_joints
+            self.robot_id[b.rows] = k
+            self.joint_mask[b.rows, :jr] = True
+            self.nominal_joint_desc[b.rows, :jr] = JOINT_NORMALIZER.normalize(d.joint[0]).to(dev, f32)
+            self.nominal_general_desc[b.rows] = GENERAL_NORMALIZER.normalize(d.general[0]).to(dev, f32)
+        self.true_joint_phys = torch.zeros(n, j, JOINT_DESCRIPTION_DIM, dtype=f32, device=dev)
+        self.true_general_phys = torch.zeros(n, GENERAL_DESCRIPTION_DIM, dtype=f32, device=dev)
+        self.true_joint_norm = torch.zeros_like(self.true_joint_phys)
+        self.true_general_norm = torch.zeros_like(self.true_general_phys)
+        self.gt_total_mass = torch.zeros(n, 1, dtype=f32, device=dev)
+        self.gt_com = torch.zeros(n, 3, dtype=f32, device=dev)
+        self.gt_inertia = torch.zeros(n, 3, 3, dtype=f32, device=dev)
+        # Per-env actuation parameters of the current embodiment (padded joints: harmless values).
+        self.q_nominal = torch.zeros(n, j, dtype=f32, device=dev)
+        self.action_scale = torch.ones(n, dtype=f32, device=dev)
+        self.max_torque = torch.ones(n, j, dtype=f32, device=dev)
+        self.max_velocity = torch.ones(n, j, dtype=f32, device=dev)
+        self.nominal_max_torque = torch.ones(n, j, dtype=f32, device=dev)
+        self.spawn_height = torch.ones(n, dtype=f32, device=dev)
+        self.prev_action = torch.zeros(n, j, dtype=f32, device=dev)
+        self.step_count = torch.zeros(n, 1, dtype=torch.int64, device=dev)
+        for b in self.blocks:
+            jr = b.model.num_joints
+            self.nominal_max_torque[b.rows, :jr] = b.model.nominal["max_torque"].to(dev, f32)
+
+    def _make_specs(self) -> None:
+        n, j, dev = self.num_envs, self.max_joints, self.device
+        dj, dg = JOINT_DESCRIPTION_DIM, GENERAL_DESCRIPTION_DIM
+        u = lambda *shape: Unbounded(shape=(n, *shape), dtype=torch.float32, device=dev)  # noqa: E731
+        self.observation_spec = Composite(
+            {
+                keys.OBS: Composite(
+                    {
+                        "joint_state": u(j, keys.JOINT_STATE_DIM),
+                        "general_state": u(keys.GENERAL_STATE_DIM),
+                        "joint_mask": Binary(n=j, shape=(n, j), dtype=torch.bool, device=dev),
+                        "joint_description": u(j, dj),
+                        "general_description": u(dg),
+                    },
+                    shape=(n,),
+                ),
+                keys.TARGET: Composite(
+                    {"joint": u(j, dj), "general": u(dg), "joint_physical": u(j, dj), "general_physical": u(dg)},
+                    shape=(n,),
+                ),
+                keys.GROUND_TRUTH: Composite({"total_mass": u(1), "com": u(3), "inertia": u(3, 3)}, shape=(n,)),
+                keys.INFO: Composite(
+                    {
+                        "nan_resets": Unbounded(shape=(n, 1), dtype=torch.int64, device=dev),
+                        "overflow_resets": Unbounded(shape=(n, 1), dtype=torch.int64, device=dev),
+                    },
+                    shape=(n,),
+                ),
+                keys.ROBOT_ID: Categorical(n=len(self.blocks), shape=(n,), dtype=torch.int64, device=dev),
+                keys.STEP_COUNT: Bounded(0, self.max_episode_steps, shape=(n, 1), dtype=torch.int64, device=dev),
+            },
+            shape=(n,),
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=(n, j), dtype=torch.float32, device=dev)
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=dev)
+        self.full_done_spec = Composite(
+            {
+                keys.DONE: Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
+                keys.TERMINATED: Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
+                keys.TRUNCATED: Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
+            },
+            shape=(n,),
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng = torch.Generator().manual_seed(int(seed if seed is not None else 0))
+
+    # ----------------------------------------------------------------------------------- reset
+    def _resample(self, block: _RobotBlock, local: torch.Tensor) -> None:
+        """Draw new embodiments for the block's ``local`` rows and place them at the nominal pose."""
+        if local.numel() == 0:
+            return
+        dev, f32 = self.device, torch.float32
+        sample = block.sampler.sample(local.numel(), self.rng)
+        truth = block.truth.compute(sample)
+        desc = describe(block.model, sample, truth)
+        block.backend.write_fields(sample.model_fields(block.model), env_ids=local.to(block.backend.device), recompute=True)
+        rows = local.to(dev) + block.rows.start
+        jr = block.model.num_joints
+        self.true_joint_phys[rows, :jr] = desc.joint.to(dev, f32)
+        self.true_general_phys[rows] = desc.general.to(dev, f32)
+        self.true_joint_norm[rows, :jr] = JOINT_NORMALIZER.normalize(desc.joint).to(dev, f32)
+        self.true_general_norm[rows] = GENERAL_NORMALIZER.normalize(desc.general).to(dev, f32)
+        self.gt_total_mass[rows] = truth["total_mass"].to(dev, f32)
+        self.gt_com[rows] = truth["com"].to(dev, f32)
+        self.gt_inertia[rows] = truth["inertia"].to(dev, f32)
+        self.q_nominal[rows, :jr] = sample.nominal_position.to(dev, f32)
+        self.action_scale[rows] = sample.action_scale.to(dev, f32)
+        self.max_torque[rows, :jr] = sample.max_torque.to(dev, f32)
+        self.max_velocity[rows, :jr] = sample.max_velocity.to(dev, f32)
+        self.spawn_height[rows] = desc.spawn_height.to(dev, f32)
+
+        sim = block.backend
+        qpos = torch.zeros(sim.num_envs, sim.nq, dtype=sim.dtype, device=sim.device)
+        qvel = torch.zeros(sim.num_envs, sim.nv, dtype=sim.dtype, device=sim.device)
+        q_joint = sample.nominal_position.clone()
+        if self.cfg.init_joint_noise > 0:
+            noise = (2 * torch.rand(q_joint.shape, generator=self.rng, dtype=torch.float64) - 1) * self.cfg.init_joint_noise
+            lo, hi = sample.jnt_range.unbind(-1)
+            q_joint = torch.minimum(torch.maximum(q_joint + noise, lo), hi)
+        ids = local.to(sim.device)
+        qpos[ids, 2] = (desc.spawn_height + 0.005).to(sim.device, sim.dtype)
+        qpos[ids, 3] = 1.0
+        qpos[ids[:, None], torch.as_tensor(block.model.qpos_adr, device=sim.device)] = q_joint.to(sim.device, sim.dtype)
+        mask = torch.zeros(sim.num_envs, dtype=torch.bool, device=sim.device)
+        mask[ids] = True
+        sim.reset(mask, qpos, qvel)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: object) -> TensorDictBase:
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(self.num_envs).to(self.device)
+        else:
+            mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        self._reset_rows(mask)
+        bad = torch.zeros(self.num_envs, 1, dtype=torch.int64, device=self.device)
+        return self._observe(bad, bad.clone())
+
+    def _reset_rows(self, mask: torch.Tensor) -> None:
+        for b in self.blocks:
+            local = mask[b.rows].nonzero().flatten().cpu()
+            self._resample(b, local)
+        self.prev_action[mask] = 0.0
+        self.step_count[mask] = 0
+
+    # ------------------------------------------------------------------------ state snapshots
+    _STATE_BUFFERS = (
+        "true_joint_phys", "true_general_phys", "true_joint_norm", "true_general_norm", "gt_total_mass",
+        "gt_com", "gt_inertia", "q_nominal", "action_scale", "max_torque", "max_velocity", "spawn_height",
+        "prev_action", "step_count",
+    )
+
+    def get_state(self) -> dict:
+        """A snapshot of everything that evolves: per-env buffers, the generator, every backend's
+        simulation state and model fields. With :meth:`set_state` it lets a run resume exactly."""
+        return {
+            "buffers": {name: getattr(self, name).clone().cpu() for name in self._STATE_BUFFERS},
+            "rng": self.rng.get_state(),
+            "backends": [b.backend.get_state() for b in self.blocks],
+        }
+
+    def set_state(self, state: dict) -> None:
+        """Restore a :meth:`get_state` snapshot (same robots and number of envs)."""
+        for name, value in state["buffers"].items():
+            getattr(self, name).copy_(value.to(self.device))
+        self.rng.set_state(state["rng"])
+        for b, s in zip(self.blocks, state["backends"], strict=True):
+            b.backend.set_state(s)
+
+    # ------------------------------------------------------------------------------------ step
+    def _gather_state(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Padded state over all robots: root ``(N, 7)``, root velocity ``(N, 6)``, joint
+        positions, velocities and torques ``(N, J)``, in float32 on the env device."""
+        n, j, dev = self.num_envs, self.max_joints, self.device
+        root = torch.zeros(n, 7, device=dev)
+        root_vel = torch.zeros(n, 6, device=dev)
+        q = torch.zeros(n, j, device=dev)
+        qd = torch.zeros(n, j, device=dev)
+        tau = torch.zeros(n, j, device=dev)
+        for b in self.blocks:
+            sim, jr = b.backend, b.model.num_joints
+            qpos, qvel = sim.qpos.to(dev, torch.float32), sim.qvel.to(dev, torch.float32)
+            root[b.rows], root_vel[b.rows] = qpos[:, :7], qvel[:, :6]
+            q[b.rows, :jr] = qpos[:, torch.as_tensor(b.model.qpos_adr, device=dev)]
+            qd[b.rows, :jr] = qvel[:, torch.as_tensor(b.model.dof_adr, device=dev)]
+            tau[b.rows, :jr] = sim.actuator_force.to(dev, torch.float32)
+        return root, root_vel, q, qd, tau
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(keys.ACTION).to(self.device, torch.float32)
+        action = torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0).clamp(-1.0, 1.0)
+        action = torch.where(self.joint_mask, action, torch.zeros_like(action))
+        target = joint_targets(action, self.q_nominal, self.action_scale)
+        _, _, _, qd, _ = self._gather_state()
+        limits = torque_speed_limits(qd, self.max_torque, self.max_velocity)
+        for b in self.blocks:
+            sim, jr = b.backend, b.model.num_joints
+            sim.write_fields({"actuator_forcerange": limits[b.rows, :jr].to(sim.device, sim.dtype)}, recompute=False)
+            sim.step(target[b.rows, :jr].to(sim.device, sim.dtype), SUBSTEPS)
+        self.prev_action = action
+        self.step_count += 1
+        overflow = torch.cat([b.backend.overflow.to(self.device) for b in self.blocks])
+        root, root_vel, q, qd, tau = self._gather_state()
+        state = torch.cat([root, root_vel, q, qd], dim=-1)
+        exploded = ~torch.isfinite(state).all(-1) | (root_vel.abs().amax(-1) > self.cfg.max_joint_velocity)
+        exploded = exploded | (qd.abs().amax(-1) > self.cfg.max_joint_velocity)
+        exploded = exploded & ~overflow
+        height, up_z = trunk_height_and_up(root)
+        fell = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        for b in self.blocks:
+            spec = b.model.spec
+            fell[b.rows] = (height[b.rows] < spec.min_height_fraction * self.spawn_height[b.rows]) | (
+                up_z[b.rows] < torch.cos(torch.tensor(spec.max_tilt))
+            )
+        terminated = (fell | exploded | overflow)[:, None]
+        truncated = (self.step_count >= self.max_episode_steps) & ~terminated
+        out = self._observe(exploded[:, None].long(), overflow[:, None].long())
+        reward = self.cfg.alive_reward * (~terminated).float()
+        out.set(keys.REWARD, reward)
+        out.set(keys.TERMINATED, terminated)
+        out.set(keys.TRUNCATED, truncated)
+        out.set(keys.DONE, terminated | truncated)
+        return out
+
+    def _observe(self, nan_resets: torch.Tensor, overflow_resets: torch.Tensor) -> TensorDictBase:
+        root, root_vel, q, qd, tau = self._gather_state()
+        js = joint_state(q, qd, tau, self.q_nominal, self.prev_action, self.nominal_max_torque)
+        gs = general_state(root, root_vel)
+        js = torch.where(self.joint_mask[..., None], js, torch.zeros_like(js))
+        js = torch.nan_to_num(js, nan=0.0, posinf=0.0, neginf=0.0).clamp(-10.0, 10.0)
+        gs = torch.nan_to_num(gs, nan=0.0, posinf=0.0, neginf=0.0).clamp(-10.0, 10.0)
+        n = self.num_envs
+        return TensorDict(
+            {
+                keys.OBS: {
+                    "joint_state": js,
+                    "general_state": gs,
+                    "joint_mask": self.joint_mask.clone(),
+                    "joint_description": self.nominal_joint_desc.clone(),
+                    "general_description": self.nominal_general_desc.clone(),
+                },
+                keys.TARGET: {
+                    "joint": self.true_joint_norm.clone(),
+                    "general": self.true_general_norm.clone(),
+                    "joint_physical": self.true_joint_phys.clone(),
+                    "general_physical": self.true_general_phys.clone(),
+                },
+                keys.GROUND_TRUTH: {
+                    "total_mass": self.gt_total_mass.clone(),
+                    "com": self.gt_com.clone(),
+                    "inertia": self.gt_inertia.clone(),
+                },
+                keys.INFO: {"nan_resets": nan_resets, "overflow_resets": overflow_resets},
+                keys.ROBOT_ID: self.robot_id.clone(),
+                keys.STEP_COUNT: self.step_count.clone(),
+            },
+            batch_size=[n],
+            device=self.device,
+        )

@@ -1,0 +1,195 @@
+"""Held-out evaluation of identification: active policy vs passive baselines.
+
+Every method is run on the *same* held-out embodiments (a fresh env seeded with ``eval.seed``,
+disjoint from the training seed, ``eval.num_embodiments`` envs per robot) for one full episode. At
+each step the identifier's estimate is compared with the truth in physical units; an env's record
+ends when its first episode does (a fall ends it early; the last estimate counts as its final one).
+
+Methods:
+
+* ``active``: the trained policy and identifier from the checkpoint;
+* ``hold``: hold the nominal pose (a = 0);
+* ``random``: uniform random actions in [-1, 1];
+* ``sine``: a per-joint chirp excitation (0.5 amplitude, random phases, frequency sweeping up to
+  2 x ``eval.sine_frequency_hz``).
+
+Each passive baseline trains its own identifier on its own data (``eval.baseline_iterations``
+identifier-only iterations on the training distribution) before it is evaluated, so the
+comparison is between *behaviours*, not between a trained and an untrained estimator.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from activeid import keys
+from activeid.descriptions import GENERAL_SLICES, GENERAL_UNITS, JOINT_SLICES, JOINT_UNITS
+from activeid.training import ActiveIdTrainer, make_env_from_cfg
+
+PAPER_JOINT = ("rotor_inertia", "range", "nominal_position", "max_torque", "max_velocity", "damping", "stiction")
+PAPER_GENERAL = ("total_mass", "dimensions", "trunk_com")
+METHODS = ("active", "hold", "random", "sine")
+
+
+@dataclass
+class EvalResult:
+    """Identification errors of one method on the held-out embodiments.
+
+    Attributes:
+        method: The method's name.
+        robot_names: Robot of each env block, in env order.
+        robot_id: ``(N,)`` robot index of each env.
+        errors: Field name -> ``(N, T)`` mean absolute error (physical units) over time.
+        valid: ``(N, T)`` bool: the step belongs to the env's first episode.
+    """
+
+    method: str
+    robot_names: tuple[str, ...]
+    robot_id: torch.Tensor
+    errors: dict[str, torch.Tensor]
+    valid: torch.Tensor
+
+    def final(self) -> dict[str, torch.Tensor]:
+        """Field -> ``(N,)`` error at the last valid step of each env's episode."""
+        last = (self.valid.long().cumsum(1) == self.valid.long().sum(1, keepdim=True)) & self.valid
+        idx = last.float().argmax(1)
+        return {k: v.gather(1, idx[:, None])[:, 0] for k, v in self.errors.items()}
+
+    def per_robot_final(self) -> dict[str, dict[str, float]]:
+        """Robot -> field -> mean final error over that robot's envs."""
+        fin = self.final()
+        return {
+            name: {k: float(v[self.robot_id == r].mean()) for k, v in fin.items()}
+            for r, name in enumerate(self.robot_names)
+        }
+
+    def per_robot_over_time(self) -> dict[str, dict[str, torch.Tensor]]:
+        """Robot -> field -> ``(T,)`` mean error over the envs still in their first episode."""
+        out = {}
+        for r, name in enumerate(self.robot_names):
+            sel = self.robot_id == r
+            v = self.valid[sel].float()
+            out[name] = {k: (e[sel] * v).sum(0) / v.sum(0).clamp_min(1) for k, e in self.errors.items()}
+        return out
+
+
+@torch.no_grad()
+def evaluate_method(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> EvalResult:
+    """Run one method's networks on a fresh held-out env for one episode and record errors."""
+    from activeid.modules.identifier import predictions_to_physical
+
+    robots = list(cfg.robots)
+    eval_cfg = cfg.copy()
+    env = make_env_from_cfg(_with_envs(cfg, cfg.eval.num_embodiments * len(robots)), seed=cfg.eval.seed)
+    held_out = ActiveIdTrainer.__new__(ActiveIdTrainer)
+    held_out.__dict__.update(trainer.__dict__)
+    del eval_cfg
+    from torchrl.envs import Compose, InitTracker, TransformedEnv
+
+    held_out.base_env = env
+    held_out.env = TransformedEnv(env, Compose(InitTracker(), trainer.identifier.make_tensordict_primer()))
+    held_out.carry = held_out.env.reset()
+    held_out.actions = "policy" if method == "active" else method
+    steps = env.max_episode_steps
+    with set_exploration_type(ExplorationType.RANDOM):
+        traj = held_out.collect(steps)
+    pj, pg = predictions_to_physical(traj.get(keys.PRED_JOINT), traj.get(keys.PRED_GENERAL), traj.get(keys.JOINT_MASK))
+    tj, tg = traj.get(keys.TRUE_JOINT_PHYSICAL), traj.get(keys.TRUE_GENERAL_PHYSICAL)
+    mask = traj.get(keys.JOINT_MASK)[..., None].float()
+    errors = {}
+    for field, sl in JOINT_SLICES.items():
+        e = ((pj[..., sl] - tj[..., sl]).abs() * mask).sum((-1, -2)) / (mask.sum((-1, -2)) * (sl.stop - sl.start)).clamp_min(1)
+        errors[field] = e.cpu()
+    for field, sl in GENERAL_SLICES.items():
+        errors[field] = (pg[..., sl] - tg[..., sl]).abs().mean(-1).cpu()
+    done = traj.get(("next", keys.DONE))[..., 0]
+    # A step is valid while no earlier step of the env ended an episode.
+    valid = (done.long().cumsum(1) - done.long()) == 0
+    return EvalResult(method, env.robot_names, env.robot_id.cpu(), errors, valid.cpu())
+
+
+def _with_envs(cfg: DictConfig, num_envs: int) -> DictConfig:
+    from omegaconf import OmegaConf
+
+    c = OmegaConf.to_container(cfg, resolve=True)
+    c["env"]["num_envs"] = num_envs
+    return OmegaConf.create(c)
+
+
+def train_baseline(cfg: DictConfig, method: str, progress: bool = False) -> ActiveIdTrainer:
+    """A fresh identifier trained on data from a passive excitation (identifier-only PPO loop)."""
+    trainer = ActiveIdTrainer(cfg, actions=method)
+    for _ in range(cfg.eval.baseline_iterations):
+        metrics = trainer.iteration_step()
+        if progress:
+            print(f"  {method} iteration {trainer.iteration}: mse_joint={metrics['mse_joint']:.4f} mse_general={metrics['mse_general']:.4f}")
+    return trainer
+
+
+def write_report(results: list[EvalResult], out: Path) -> str:
+    """Write the CSVs and the figure into ``out``; return the printed table."""
+    out.mkdir(parents=True, exist_ok=True)
+    finals = {r.method: r.per_robot_final() for r in results}
+    robots = results[0].robot_names
+    methods = [r.method for r in results]
+    with open(out / "final_errors.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["robot", "field", "unit", *methods])
+        for robot in robots:
+            for field in (*JOINT_SLICES, *GENERAL_SLICES):
+                unit = JOINT_UNITS.get(field) or GENERAL_UNITS.get(field)
+                w.writerow([robot, field, unit, *(f"{finals[m][robot][field]:.6g}" for m in methods)])
+    with open(out / "errors_over_time.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "robot", "field", "step", "error"])
+        for r in results:
+            for robot, fields in r.per_robot_over_time().items():
+                for field, series in fields.items():
+                    for t in range(0, len(series), 10):
+                        w.writerow([r.method, robot, field, t, f"{float(series[t]):.6g}"])
+    lines = []
+    header = f"{'robot':<9} {'parameter':<17} {'unit':<9}" + "".join(f"{m:>11}" for m in methods)
+    lines.append(header)
+    lines.append("-" * len(header))
+    for robot in robots:
+        for field in (*PAPER_JOINT, *PAPER_GENERAL):
+            unit = JOINT_UNITS.get(field) or GENERAL_UNITS.get(field)
+            lines.append(f"{robot:<9} {field:<17} {unit:<9}" + "".join(f"{finals[m][robot][field]:11.4g}" for m in methods))
+    table = "\n".join(lines)
+    (out / "table.txt").write_text(table + "\n")
+    _figure(results, out / "identification_errors.png")
+    return table
+
+
+def _figure(results: list[EvalResult], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    robots = results[0].robot_names
+    fig, axes = plt.subplots(2, len(robots), figsize=(4.2 * len(robots), 7), squeeze=False)
+    width = 0.8 / len(results)
+    for col, robot in enumerate(robots):
+        for row, fields in enumerate((PAPER_JOINT, PAPER_GENERAL)):
+            ax = axes[row, col]
+            for k, r in enumerate(results):
+                fin = r.per_robot_final()[robot]
+                ax.bar([i + k * width for i in range(len(fields))], [fin[f] for f in fields], width, label=r.method)
+            units = [JOINT_UNITS.get(f) or GENERAL_UNITS.get(f) for f in fields]
+            ax.set_xticks([i + 0.4 - width / 2 for i in range(len(fields))])
+            ax.set_xticklabels([f"{f}\n[{u}]" for f, u in zip(fields, units, strict=True)], rotation=45, ha="right", fontsize=7)
+            ax.set_yscale("log")
+            ax.set_title(f"{robot}: {'joint-level' if row == 0 else 'general'}")
+            if row == 0 and col == 0:
+                ax.legend(fontsize=7)
+    fig.suptitle("Identification error at the end of the episode (held-out embodiments)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,47 @@
+"""Factories: the one place that turns configuration into envs (and, lazily, backends)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import fields
+from typing import Any
+
+from activeid.envs.legged_env import EnvCfg, LeggedEnv
+from activeid.randomization import RandomizationCfg
+
+
+def make_env(
+    backend: str = "mujoco",
+    robots: Sequence[str] = ("go2",),
+    num_envs: int = 4,
+    device: str = "cpu",
+    seed: int = 0,
+    randomization: RandomizationCfg | dict | None = None,
+    backend_options: dict | None = None,
+    **env_options: Any,
+) -> LeggedEnv:
+    """Build a :class:`LeggedEnv` in one line.
+
+    The keyword arguments mirror the recipe's ``env`` configuration section (:class:`EnvCfg`).
+
+    Args:
+        backend: ``"mujoco"`` (CPU MuJoCo) or ``"warp"`` (MuJoCo-Warp).
+        robots: Registered robot names or MJCF paths; envs are split among them.
+        num_envs: Total number of envs.
+        device: Torch device (``"cuda"`` for warp on a GPU).
+        seed: Seed of the env's generator.
+        randomization: Randomization ranges (a :class:`RandomizationCfg` or a dict of its fields).
+        backend_options: Extra keyword arguments for the backend constructor.
+        **env_options: Other :class:`EnvCfg` fields (``episode_length_s``, ``alive_reward``, ...).
+
+    Raises:
+        TypeError: For an unknown option (the message lists the valid ones).
+    """
+    valid = {f.name for f in fields(EnvCfg)} - {"num_envs", "robots", "randomization"}
+    unknown = set(env_options) - valid
+    if unknown:
+        raise TypeError(f"unknown env option(s) {sorted(unknown)}; valid: {sorted(valid)}")
+    if isinstance(randomization, dict):
+        randomization = RandomizationCfg(**randomization)
+    cfg = EnvCfg(num_envs=num_envs, robots=tuple(robots), randomization=randomization or RandomizationCfg(), **env_options)
+    return LeggedEnv(cfg, backend=backend, device=device, seed=seed, backend_options=backend_options)

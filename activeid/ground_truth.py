@@ -1,0 +1,226 @@
+"""Ground truth of sampled embodiments, computed by Pinocchio.
+
+One Pinocchio model per robot is built once from the compiled nominal MuJoCo model and then
+*updated in place* for every sampled embodiment (joint placements, joint axes, link inertias);
+nothing is re-parsed. For each embodiment it gives, at the nominal pose (trunk at the origin with
+identity orientation, joints at their nominal positions, so world axes = trunk axes):
+
+* total mass (kg), whole-body COM (m) and the composite inertia about the COM (3x3, kg m^2),
+* every robot body's placement (rotation and position) in the trunk frame, from which the
+  descriptions take joint anchors and axes, link COMs and the robot's bounding box.
+
+MuJoCo <-> Pinocchio conventions, all handled here:
+
+* **Tree.** Each robot body with a hinge gets one Pinocchio joint whose frame is the MuJoCo body
+  frame translated to the joint anchor (``jnt_pos``). Bodies without a joint are welded: their
+  inertia is added to the parent joint's. Joint order is MuJoCo's hinge order.
+* **Hinge axes** are ``JointModelRevoluteUnaligned`` with the MuJoCo axis (in the body frame); a
+  randomized axis replaces the joint model in place.
+* **Free-flyer configuration.** MuJoCo ``qpos[3:7]`` is a quaternion ``w x y z``; Pinocchio's
+  free-flyer uses ``x y z w``. (:func:`mujoco_to_pinocchio_qpos` converts.)
+* **Free-flyer velocity.** MuJoCo's free-joint ``qvel`` is (linear velocity in the world frame,
+  angular velocity in the body frame); Pinocchio's is the spatial velocity (linear, angular), both
+  in the body frame. (:func:`mujoco_to_pinocchio_qvel` converts.)
+* **Inertia.** MuJoCo stores principal moments with the principal frame ``(ipos, iquat)`` in the
+  body frame; Pinocchio takes mass, COM and the full 3x3 rotational inertia about the COM.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from activeid.randomization import EmbodimentSample
+from activeid.robots.model import RobotModel
+
+_has_pinocchio = importlib.util.find_spec("pinocchio") is not None
+
+
+def _pin():  # noqa: ANN202
+    if not _has_pinocchio:
+        raise ImportError("ground truth needs Pinocchio: pip install pin")
+    import pinocchio
+
+    return pinocchio
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` in MuJoCo order ``w x y z``."""
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def mujoco_to_pinocchio_qpos(qpos: np.ndarray) -> np.ndarray:
+    """MuJoCo free-base ``qpos`` (quaternion ``w x y z``) -> Pinocchio ``q`` (``x y z w``)."""
+    q = np.array(qpos, dtype=np.float64)
+    q[3:7] = np.asarray(qpos)[[4, 5, 6, 3]]
+    return q
+
+
+def mujoco_to_pinocchio_qvel(qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+    """MuJoCo free-base ``qvel`` (linear world, angular body) -> Pinocchio ``v`` (both body)."""
+    v = np.array(qvel, dtype=np.float64)
+    rot = quat_to_matrix(np.asarray(qpos)[3:7])
+    v[0:3] = rot.T @ np.asarray(qvel)[0:3]
+    return v
+
+
+class GroundTruth:
+    """Pinocchio model of one robot, updated in place per embodiment.
+
+    Args:
+        robot: The robot's compiled nominal model.
+    """
+
+    def __init__(self, robot: RobotModel) -> None:
+        pin = _pin()
+        self.pin = pin
+        self.robot = robot
+        nb = robot.num_bodies
+        self.body_joint = np.zeros(nb, dtype=np.int64)  # Pinocchio joint id carrying each body
+        joint_of_body = dict(zip(robot.joint_body.tolist(), range(robot.num_joints), strict=True))
+        self.body_hinge = np.full(nb, -1, dtype=np.int64)  # hinge index of each body or -1
+        model = pin.Model()
+        self.body_joint[0] = model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "root")
+        for b in range(1, nb):
+            parent = int(robot.body_parent[b])
+            if b in joint_of_body:
+                k = joint_of_body[b]
+                self.body_hinge[b] = k
+                axis = robot.nominal["jnt_axis"][k].numpy()
+                jid = model.addJoint(
+                    int(self.body_joint[parent]),
+                    pin.JointModelRevoluteUnaligned(axis / np.linalg.norm(axis)),
+                    pin.SE3.Identity(),
+                    robot.joint_names[k],
+                )
+                self.body_joint[b] = jid
+            else:
+                self.body_joint[b] = self.body_joint[parent]
+        for j in range(1, model.njoints):
+            model.appendBodyToJoint(j, pin.Inertia.Zero(), pin.SE3.Identity())
+        hinge_ids = [int(self.body_joint[robot.joint_body[k]]) for k in range(robot.num_joints)]
+        if hinge_ids != list(range(2, 2 + robot.num_joints)):
+            raise AssertionError("Pinocchio joint order must follow MuJoCo's hinge order")
+        self.model = model
+        self.data = model.createData()
+        self._body_quat = robot.nominal["body_quat"].numpy()
+        self._body_rot = quat_to_matrix(self._body_quat)
+        self._iquat_rot = quat_to_matrix(robot.nominal["body_iquat"].numpy())
+        self._jnt_pos = robot.nominal["jnt_pos"].numpy()
+        axis = robot.nominal["jnt_axis"].numpy()
+        self._nominal_axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+
+    def _frames(self, sample: EmbodimentSample) -> dict[str, np.ndarray]:
+        """Batched (numpy, over all N) joint placements, joint inertias and body frames.
+
+        A randomized hinge axis is realised by rotating the joint frame (``tilt``: the rotation
+        taking the nominal axis onto the sampled one), so that each Pinocchio joint keeps its
+        nominal axis and no joint model is replaced per sample.
+        """
+        robot = self.robot
+        n, nb, nj = sample.batch_size[0], robot.num_bodies, robot.num_joints
+        body_pos = sample.body_pos.numpy()
+        mass = sample.body_mass.numpy()
+        ipos = sample.body_ipos.numpy()
+        inertia = sample.body_inertia.numpy()
+        tilt = _rotation_between(self._nominal_axis, sample.jnt_axis.numpy())  # (N, J, 3, 3)
+        frame_r = np.empty((n, nb, 3, 3))
+        frame_p = np.empty((n, nb, 3))
+        frame_r[:, 0], frame_p[:, 0] = np.eye(3), 0.0
+        place_r = np.empty((n, nj, 3, 3))
+        place_p = np.empty((n, nj, 3))
+        for b in range(1, nb):
+            parent = int(robot.body_parent[b])
+            r = frame_r[:, parent] @ self._body_rot[b]
+            p = np.einsum("nij,nj->ni", frame_r[:, parent], body_pos[:, b]) + frame_p[:, parent]
+            k = int(self.body_hinge[b])
+            if k >= 0:
+                anchor = self._jnt_pos[k]
+                place_r[:, k] = r @ tilt[:, k]
+                place_p[:, k] = p + r @ anchor
+                frame_r[:, b] = np.swapaxes(tilt[:, k], -1, -2)
+                frame_p[:, b] = -np.einsum("nij,j->ni", frame_r[:, b], anchor)
+            else:
+                frame_r[:, b], frame_p[:, b] = r, p
+        # Dynamic parameters [m, m c, I_origin (xx, xy, yy, xz, yz, zz)] are linear, so the bodies
+        # welded to one joint simply add up.
+        rot = frame_r @ self._iquat_rot  # (N, B, 3, 3)
+        i_com = rot @ (inertia[..., :, None] * np.swapaxes(rot, -1, -2))
+        c = np.einsum("nbij,nbj->nbi", frame_r, ipos) + frame_p
+        i_origin = i_com + mass[..., None, None] * ((c * c).sum(-1)[..., None, None] * np.eye(3) - c[..., :, None] * c[..., None, :])
+        body_params = np.concatenate([
+            mass[..., None], mass[..., None] * c,
+            i_origin[..., [0, 0, 1, 0, 1, 2], [0, 1, 1, 2, 2, 2]],
+        ], axis=-1)
+        joint_params = np.zeros((n, self.model.njoints, 10))
+        np.add.at(joint_params, (slice(None), self.body_joint), body_params)
+        return {"place_r": place_r, "place_p": place_p, "params": joint_params, "frame_r": frame_r, "frame_p": frame_p}
+
+    def compute(self, sample: EmbodimentSample) -> TensorDict:
+        """Ground truth of every embodiment in ``sample`` at its nominal pose, in the trunk frame.
+
+        Returns:
+            TensorDict with batch ``[N]`` (float64): ``total_mass (N, 1)``, ``com (N, 3)``,
+            ``inertia (N, 3, 3)`` (about the COM), ``body_rot (N, B, 3, 3)`` and
+            ``body_pos (N, B, 3)`` (body frames in the trunk frame).
+        """
+        pin, model, data = self.pin, self.model, self.data
+        n, nj = sample.batch_size[0], self.robot.num_joints
+        f = self._frames(sample)
+        place_r, place_p, params = f["place_r"], f["place_p"], f["params"]
+        placements, inertias, from_params = model.jointPlacements, model.inertias, pin.Inertia.FromDynamicParameters
+        q_nom = sample.nominal_position.numpy()
+        q = pin.neutral(model)
+        zero_v = np.zeros(model.nv)
+        total_mass = np.empty((n, 1))
+        com = np.empty((n, 3))
+        inertia = np.empty((n, 3, 3))
+        joint_h = np.empty((n, model.njoints, 4, 4))
+        for i in range(n):
+            inertias[1] = from_params(params[i, 1])
+            for k in range(nj):
+                placements[k + 2] = pin.SE3(place_r[i, k], place_p[i, k])
+                inertias[k + 2] = from_params(params[i, k + 2])
+            q[7:] = q_nom[i]
+            pin.ccrba(model, data, q, zero_v)  # runs the forward kinematics too
+            total_mass[i, 0] = data.Ig.mass
+            com[i] = data.com[0]
+            inertia[i] = data.Ig.inertia
+            joint_h[i] = [o.homogeneous for o in data.oMi]
+        h = joint_h[:, self.body_joint]  # (N, B, 4, 4)
+        body_rot = h[..., :3, :3] @ f["frame_r"]
+        body_pos = np.einsum("nbij,nbj->nbi", h[..., :3, :3], f["frame_p"]) + h[..., :3, 3]
+        return TensorDict(
+            {
+                "total_mass": torch.from_numpy(total_mass),
+                "com": torch.from_numpy(com),
+                "inertia": torch.from_numpy(inertia),
+                "body_rot": torch.from_numpy(body_rot),
+                "body_pos": torch.from_numpy(body_pos),
+            },
+            batch_size=[n],
+        )
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotations ``(..., 3, 3)`` taking unit vectors ``a (J, 3)`` onto ``b (N, J, 3)`` (shortest arc)."""
+    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    a = np.broadcast_to(a, b.shape)
+    v = np.cross(a, b)
+    c = (a * b).sum(-1)
+    vx = np.zeros(b.shape + (3,))
+    vx[..., 0, 1], vx[..., 0, 2] = -v[..., 2], v[..., 1]
+    vx[..., 1, 0], vx[..., 1, 2] = v[..., 2], -v[..., 0]
+    vx[..., 2, 0], vx[..., 2, 1] = -v[..., 1], v[..., 0]
+    # Rodrigues in the form R = I + [v] + [v]^2 / (1 + c); sampled tilts are far from 180 degrees.
+    return np.eye(3) + vx + (vx @ vx) / (1.0 + c)[..., None, None]

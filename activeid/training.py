@@ -1,0 +1,281 @@
+"""Building blocks of the active-identification PPO recipe, kept out of the script itself.
+
+:class:`ActiveIdTrainer` owns the env, the three networks (URMA policy, URMA critic, GRU
+identifier), the losses (TorchRL ``ClipPPOLoss`` + :class:`~activeid.modules.IdentificationLoss`),
+the optimizer and the rollout state, and exposes one :meth:`ActiveIdTrainer.iteration` (collect ->
+r_id -> GAE -> PPO epochs) plus a complete :meth:`~ActiveIdTrainer.state_dict` so a run resumes
+bit for bit.
+
+Per iteration:
+
+1. Collect ``T`` steps of all ``N`` envs with ``TensorDictSequential(identifier, actor)``: the
+   identifier runs every step, so its GRU state is carried (reset where ``is_init``) and stored.
+2. r_id for action a_t from the identifier's estimate *after* it has seen o_{t+1}
+   (:class:`~activeid.modules.IdentificationReward` steps the identifier once more on the
+   ``"next"`` observations from the stored state), added to the env's reward.
+3. GAE (TorchRL): ``terminated`` cuts the bootstrap, truncation bootstraps from V(o_{t+1}).
+4. ``ppo_epochs`` epochs over ``num_minibatches`` groups of whole env sequences: ClipPPOLoss on the
+   flattened group, IdentificationLoss on the ``(n, T)`` sequences (truncated BPTT from the stored
+   start state), summed ``loss_*`` entries, one backward, one Adam step with gradient clipping.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from activeid import keys
+from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
+from activeid.envs.legged_env import EnvCfg, LeggedEnv
+from activeid.randomization import RandomizationCfg
+
+
+def make_env_from_cfg(cfg: DictConfig, seed: int | None = None, robots: Sequence[str] | None = None) -> LeggedEnv:
+    """The recipe's env: ``cfg.env`` + ``cfg.robots`` + ``cfg.randomization`` on ``cfg.backend``."""
+    env_cfg = EnvCfg(
+        robots=tuple(robots if robots is not None else cfg.robots),
+        randomization=RandomizationCfg(**OmegaConf.to_container(cfg.randomization, resolve=True)),
+        **OmegaConf.to_container(cfg.env, resolve=True),
+    )
+    return LeggedEnv(env_cfg, backend=cfg.backend, device=cfg.device, seed=cfg.seed if seed is None else seed)
+
+
+def make_networks(cfg: DictConfig) -> tuple[Any, Any, Any]:
+    """URMA actor, URMA critic and GRU identifier sized by ``cfg.policy`` / ``cfg.identifier``."""
+    from activeid.modules import make_identifier, make_urma_actor, make_urma_critic
+
+    p, i = cfg.policy, cfg.identifier
+    actor = make_urma_actor(
+        num_slots=p.num_slots, latent_dim=p.joint_latent_dim, core_hidden=tuple(p.core_hidden),
+        decoder_hidden=p.decoder_hidden, init_std=p.init_std,
+    )
+    critic = make_urma_critic(
+        privileged=p.critic_privileged, num_slots=p.num_slots, latent_dim=p.joint_latent_dim,
+        core_hidden=tuple(p.core_hidden),
+    )
+    identifier = make_identifier(
+        num_slots=i.num_slots, latent_dim=i.joint_latent_dim, embed_dim=i.encoder_hidden,
+        hidden_size=i.gru_hidden, decoder_hidden=i.decoder_hidden,
+    )
+    return actor, critic, identifier
+
+
+def _flat(td: TensorDictBase) -> dict[str, torch.Tensor]:
+    return {k: v.cpu() for k, v in td.flatten_keys("/").items()}
+
+
+def _unflat(d: dict[str, torch.Tensor], batch: Sequence[int], device: torch.device) -> TensorDictBase:
+    return TensorDict(dict(d), batch_size=list(batch)).unflatten_keys("/").to(device)
+
+
+class ActiveIdTrainer:
+    """Active embodiment identification with PPO (see the module docstring).
+
+    Args:
+        cfg: The validated recipe configuration (:func:`activeid.config.load_cfg`).
+        env: The env (default: built from ``cfg``).
+        actions: ``"policy"`` (active identification) or a passive excitation used by the
+            baselines (``"hold"``, ``"random"``, ``"sine"``); passive runs train the identifier only.
+    """
+
+    def __init__(self, cfg: DictConfig, env: LeggedEnv | None = None, actions: str = "policy") -> None:
+        from activeid.modules import IdentificationLoss, IdentificationReward
+
+        torch.manual_seed(cfg.seed)
+        self.cfg = cfg
+        self.device = torch.device(cfg.device)
+        self.base_env = env if env is not None else make_env_from_cfg(cfg)
+        self.actor, self.critic, self.identifier = (m.to(self.device) for m in make_networks(cfg))
+        self.env = TransformedEnv(self.base_env, Compose(InitTracker(), self.identifier.make_tensordict_primer()))
+        self.actions = actions
+        self.policy = TensorDictSequential(self.identifier, self.actor)
+        self.ppo_loss = ClipPPOLoss(
+            self.actor, self.critic, clip_epsilon=cfg.loss.clip_epsilon, entropy_bonus=cfg.loss.entropy_coef > 0,
+            entropy_coeff=cfg.loss.entropy_coef, critic_coeff=cfg.loss.critic_coef, loss_critic_type="l2",
+            normalize_advantage=cfg.loss.normalize_advantage,
+        )
+        self.gae = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.lmbda, value_network=self.critic, average_gae=False)
+        self.id_loss = IdentificationLoss(self.identifier)
+        self.reward = IdentificationReward(self.identifier, temperature=cfg.reward.temperature, mode="add")
+        params = list(self.identifier.parameters())
+        if actions == "policy":
+            params += list(self.actor.parameters()) + list(self.critic.parameters())
+        self.params = params
+        self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr)
+        n, t = cfg.env.num_envs, cfg.collector.rollout_steps
+        self.frames_per_iteration = n * t
+        self.total_iterations = max(1, cfg.collector.total_frames // self.frames_per_iteration)
+        self.iteration = 0
+        self.frames = 0
+        self.carry = self.env.reset()
+        self._sine_phase = torch.rand(self.base_env.max_joints, generator=self.base_env.rng) * 6.2832
+
+    # ----------------------------------------------------------------------------- collection
+    def _passive_action(self, td: TensorDictBase) -> torch.Tensor:
+        n, j = self.base_env.num_envs, self.base_env.max_joints
+        if self.actions == "hold":
+            return torch.zeros(n, j, device=self.device)
+        if self.actions == "random":
+            return torch.rand(n, j, generator=self.base_env.rng).to(self.device) * 2 - 1
+        if self.actions == "sine":
+            # A chirp per joint: frequency sweeps 0.2 -> 2 x eval.sine_frequency_hz over the episode.
+            t = td.get(keys.STEP_COUNT).float() * 0.02  # (N, 1) seconds
+            f0 = self.cfg.eval.sine_frequency_hz
+            frac = t / max(self.cfg.env.episode_length_s, 1e-6)
+            freq = f0 * (0.2 + 1.8 * frac)
+            return 0.5 * torch.sin(6.2832 * freq * t + self._sine_phase.to(self.device))
+        raise ValueError(f"unknown action source {self.actions!r}; choose policy, hold, random or sine")
+
+    @torch.no_grad()
+    def collect(self, steps: int) -> TensorDictBase:
+        """Roll the env ``steps`` control steps from the carried state; returns ``(N, T)``."""
+        out = []
+        td = self.carry
+        with set_exploration_type(ExplorationType.RANDOM):
+            for _ in range(steps):
+                if self.actions == "policy":
+                    td = self.policy(td)
+                else:
+                    td = self.identifier(td)
+                    td.set(keys.ACTION, self._passive_action(td))
+                td, td_next = self.env.step_and_maybe_reset(td)
+                out.append(td)
+                td = td_next
+        self.carry = td
+        return torch.stack(out, dim=1)
+
+    # --------------------------------------------------------------------------------- update
+    def _lr(self) -> float:
+        if not self.cfg.optim.anneal_lr:
+            return self.cfg.optim.lr
+        return self.cfg.optim.lr * max(0.0, 1.0 - self.iteration / self.total_iterations)
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """PPO + identification epochs over ``batch`` ``(N, T)``; returns mean loss diagnostics."""
+        cfg = self.cfg
+        for group in self.optimizer.param_groups:
+            group["lr"] = self._lr()
+        if self.actions == "policy":
+            with torch.no_grad():
+                self.gae(batch)
+        n = batch.shape[0]
+        groups = min(cfg.loss.num_minibatches, n)
+        sums: dict[str, float] = {}
+        count = 0
+        for _ in range(cfg.loss.ppo_epochs):
+            perm = torch.randperm(n, device=self.device)
+            for idx in perm.chunk(groups):
+                sub = batch[idx]
+                losses = self.id_loss(sub)
+                total = cfg.loss.identification_coef * losses["loss_identification"]
+                if self.actions == "policy":
+                    ppo = self.ppo_loss(sub.reshape(-1))
+                    total = total + sum(v for k, v in ppo.items() if k.startswith("loss_"))
+                    losses.update(ppo.select(*[k for k in ppo.keys() if k.startswith("loss_") or k in ("kl_approx", "clip_fraction", "entropy", "explained_variance")]))
+                self.optimizer.zero_grad(set_to_none=True)
+                total.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.optim.max_grad_norm)
+                self.optimizer.step()
+                for k, v in losses.items():
+                    sums[k] = sums.get(k, 0.0) + float(v.detach().float().mean())
+                sums["grad_norm"] = sums.get("grad_norm", 0.0) + float(grad_norm)
+                count += 1
+        return {k: v / count for k, v in sums.items()}
+
+    @torch.no_grad()
+    def robot_errors(self, batch: TensorDictBase) -> dict[str, float]:
+        """Mean absolute identification error per robot and field (physical units), from the
+        estimates after o_{t+1} over the batch."""
+        from activeid.modules import identification_errors  # noqa: F401  (keeps module import lazy)
+        from activeid.modules.identifier import predictions_to_physical
+
+        nxt = batch.get("next")
+        pj, pg = predictions_to_physical(
+            nxt.get(keys.PRED_JOINT), nxt.get(keys.PRED_GENERAL), nxt.get(keys.JOINT_MASK)
+        )
+        tj, tg = nxt.get(keys.TRUE_JOINT_PHYSICAL), nxt.get(keys.TRUE_GENERAL_PHYSICAL)
+        mask = nxt.get(keys.JOINT_MASK)
+        rid = batch.get(keys.ROBOT_ID)
+        out = {}
+        for r, name in enumerate(self.base_env.robot_names):
+            sel = rid == r
+            if not sel.any():
+                continue
+            m = mask[sel][..., None].float()
+            ej = ((pj[sel] - tj[sel]).abs() * m).sum(dim=tuple(range(m.dim() - 1))) / m.sum().clamp_min(1)
+            eg = (pg[sel] - tg[sel]).abs().mean(dim=tuple(range(pg[sel].dim() - 1)))
+            for field, sl in JOINT_SLICES.items():
+                out[f"{name}/error_{field}"] = float(ej[sl].mean())
+            for field, sl in GENERAL_SLICES.items():
+                out[f"{name}/error_{field}"] = float(eg[sl].mean())
+        return out
+
+    def iteration_step(self) -> dict[str, float]:
+        """One iteration: collect, r_id, GAE, update. Returns the metrics to log."""
+        t0 = time.perf_counter()
+        batch = self.collect(self.cfg.collector.rollout_steps)
+        t_collect = time.perf_counter() - t0
+        self.reward(batch)
+        t1 = time.perf_counter()
+        metrics = self.update(batch)
+        t_update = time.perf_counter() - t1
+        self.iteration += 1
+        self.frames += self.frames_per_iteration
+        nxt = batch.get("next")
+        metrics.update({
+            "reward_id": float(nxt.get(keys.ID_REWARD).mean()),
+            "reward": float(nxt.get(keys.REWARD).mean()),
+            "done_fraction": float(nxt.get(keys.DONE).float().mean()),
+            "terminated_fraction": float(nxt.get(keys.TERMINATED).float().mean()),
+            "nan_resets": float(nxt.get(keys.NAN_RESETS).sum()),
+            "overflow_resets": float(nxt.get(keys.OVERFLOW_RESETS).sum()),
+            "lr": self._lr(),
+            "steps_per_s": self.frames_per_iteration / max(t_collect + t_update, 1e-9),
+            "collect_steps_per_s": self.frames_per_iteration / max(t_collect, 1e-9),
+            "frames": float(self.frames),
+        })
+        metrics.update(self.robot_errors(batch))
+        return metrics
+
+    # ---------------------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs to continue exactly (plain tensors and values)."""
+        return {
+            "config": OmegaConf.to_container(self.cfg, resolve=True),
+            "actions": self.actions,
+            "iteration": self.iteration,
+            "frames": self.frames,
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "identifier": self.identifier.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            "env": self.base_env.get_state(),
+            "carry": _flat(self.carry),
+        }
+
+    def load_state_dict(self, state: dict[str, Any], networks_only: bool = False) -> None:
+        """Restore :meth:`state_dict` (``networks_only``: weights only, for evaluation)."""
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.identifier.load_state_dict(state["identifier"])
+        if networks_only:
+            return
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.iteration, self.frames = int(state["iteration"]), int(state["frames"])
+        torch.set_rng_state(state["torch_rng"])
+        if state["cuda_rng"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
+        self.base_env.set_state(state["env"])
+        self.carry = _unflat(state["carry"], self.carry.batch_size, self.device)

@@ -1,0 +1,144 @@
+"""CPU MuJoCo backend: one ``MjModel``/``MjData`` per env, stepped in a loop.
+
+Per-env models are what make per-env embodiments possible on the C engine (an ``MjModel`` holds
+one embodiment). Each control step copies the targets into every ``MjData`` and calls ``mj_step``
+``n_substeps`` times per env; state is then gathered into float64 torch tensors. The benchmark
+``benchmarks/env_throughput.py`` compares this loop with ``mujoco.rollout`` (threads).
+
+MuJoCo quietly resets an ``MjData`` whose ``qpos``/``qvel``/``qacc`` became non-finite or huge
+(warnings ``mjWARN_BADQPOS/BADQVEL/BADQACC``). So that the env sees and counts such a divergence
+instead of a silent teleport, this backend reports the state of an env whose step raised one of
+these warnings as NaN (until its next :meth:`MujocoCpuBackend.reset`).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+
+import mujoco
+import numpy as np
+import torch
+
+from activeid.backends.base import RANDOMIZED_FIELDS
+from activeid.randomization import write_model_fields
+
+_BAD_STATE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
+
+
+def _bad_state_count(d: mujoco.MjData) -> int:
+    return sum(d.warning[int(w)].number for w in _BAD_STATE_WARNINGS)
+
+
+class MujocoCpuBackend:
+    """``num_envs`` CPU MuJoCo simulations of one robot (see :class:`~activeid.backends.base.PhysicsBackend`).
+
+    Args:
+        mjmodel: The compiled nominal scene; each env gets its own copy.
+        num_envs: Number of envs N.
+        device: Torch device of the tensors it returns (the simulation itself runs on the CPU).
+    """
+
+    def __init__(self, mjmodel: mujoco.MjModel, num_envs: int, device: str | torch.device = "cpu") -> None:
+        self.num_envs = num_envs
+        self.device = torch.device(device)
+        self.dtype = torch.float64
+        self.nq, self.nv, self.nu = mjmodel.nq, mjmodel.nv, mjmodel.nu
+        self.models = [copy.copy(mjmodel) for _ in range(num_envs)]
+        self.datas = [mujoco.MjData(m) for m in self.models]
+        self._qpos = np.zeros((num_envs, self.nq))
+        self._qvel = np.zeros((num_envs, self.nv))
+        self._force = np.zeros((num_envs, self.nu))
+        self._gather()
+
+    def _gather(self) -> None:
+        for i, d in enumerate(self.datas):
+            self._qpos[i] = d.qpos
+            self._qvel[i] = d.qvel
+            self._force[i] = d.actuator_force
+
+    @property
+    def qpos(self) -> torch.Tensor:
+        """``(N, nq)`` generalized positions."""
+        return torch.from_numpy(self._qpos.copy()).to(self.device)
+
+    @property
+    def qvel(self) -> torch.Tensor:
+        """``(N, nv)`` generalized velocities."""
+        return torch.from_numpy(self._qvel.copy()).to(self.device)
+
+    @property
+    def actuator_force(self) -> torch.Tensor:
+        """``(N, nu)`` actuator torques of the last physics step."""
+        return torch.from_numpy(self._force.copy()).to(self.device)
+
+    @property
+    def overflow(self) -> torch.Tensor:
+        """``(N,)`` bool; CPU MuJoCo grows its buffers, so this is always False."""
+        return torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+
+    def reset(self, mask: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor) -> None:
+        """Reset the masked rows to ``qpos``/``qvel`` (see the contract)."""
+        rows = mask.nonzero().flatten().tolist()
+        qpos_np, qvel_np = qpos.detach().cpu().numpy(), qvel.detach().cpu().numpy()
+        for i in rows:
+            m, d = self.models[i], self.datas[i]
+            mujoco.mj_resetData(m, d)
+            d.qpos[:] = qpos_np[i]
+            d.qvel[:] = qvel_np[i]
+            mujoco.mj_forward(m, d)
+            self._qpos[i], self._qvel[i], self._force[i] = d.qpos, d.qvel, d.actuator_force
+
+    def step(self, ctrl: torch.Tensor, n_substeps: int) -> None:
+        """Hold ``ctrl`` ``(N, nu)`` for ``n_substeps`` physics steps in every env."""
+        ctrl_np = ctrl.detach().cpu().numpy()
+        for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+            d.ctrl[:] = ctrl_np[i]
+            before = _bad_state_count(d)
+            for _ in range(n_substeps):
+                mujoco.mj_step(m, d)
+            self._qpos[i], self._qvel[i], self._force[i] = d.qpos, d.qvel, d.actuator_force
+            if _bad_state_count(d) != before:
+                self._qpos[i] = np.nan
+
+    def write_fields(
+        self, fields: Mapping[str, torch.Tensor], env_ids: torch.Tensor | None = None, recompute: bool = True
+    ) -> None:
+        """Write per-env model fields into the per-env ``MjModel`` copies (see the contract)."""
+        ids = range(self.num_envs) if env_ids is None else env_ids.tolist()
+        # One conversion per field for the whole batch: per-env tensor->numpy calls dominate otherwise.
+        batch = {name: value.detach().cpu().numpy() for name, value in fields.items()}
+        for k, i in enumerate(ids):
+            m = self.models[i]
+            write_model_fields({name: getattr(m, name) for name in batch}, {n: v[k] for n, v in batch.items()})
+            if recompute:
+                mujoco.mj_setConst(m, self.datas[i])
+
+    def read_field(self, name: str) -> torch.Tensor:
+        """``(N, *shape)`` a copy of one model field over all envs."""
+        return torch.from_numpy(np.stack([getattr(m, name) for m in self.models]).astype(np.float64)).to(self.device)
+
+    def get_state(self) -> dict[str, torch.Tensor]:
+        """Full integration state ``(N, nstate)`` (``mjSTATE_INTEGRATION``) and model fields."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        size = mujoco.mj_stateSize(self.models[0], spec)
+        state = np.zeros((self.num_envs, size))
+        for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+            mujoco.mj_getState(m, d, state[i], spec)
+        out = {"integration": torch.from_numpy(state)}
+        out.update({f"model.{name}": self.read_field(name).cpu() for name in RANDOMIZED_FIELDS})
+        return out
+
+    def set_state(self, state: Mapping[str, torch.Tensor]) -> None:
+        """Restore a :meth:`get_state` snapshot."""
+        fields = {k.removeprefix("model."): v for k, v in state.items() if k.startswith("model.")}
+        self.write_fields(fields, recompute=True)
+        integration = state["integration"].cpu().numpy()
+        for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+            mujoco.mj_setState(m, d, integration[i], mujoco.mjtState.mjSTATE_INTEGRATION)
+            mujoco.mj_forward(m, d)
+            self._qpos[i], self._qvel[i], self._force[i] = d.qpos, d.qvel, d.actuator_force

@@ -1,0 +1,166 @@
+"""Cost of one randomized embodiment on the CPU, per stage, for every registered robot.
+
+Stages (each timed over a batch of ``--num`` embodiments and reported per embodiment):
+
+* ``sample``: :meth:`EmbodimentSampler.sample` (torch, batched);
+* ``model_fields``: :meth:`EmbodimentSample.model_fields` (torch, batched);
+* ``apply`` = ``write`` + ``set_const``: :func:`write_model_fields` into each env's own ``MjModel``
+  (per-env torch rows, as the CPU backend's ``write_fields`` passes them), then ``mj_setConst``
+  (a Python loop over envs);
+* ``ground_truth``: :meth:`GroundTruth.compute` (Pinocchio, a loop over embodiments);
+* ``describe``: :func:`activeid.descriptions.describe` (torch, batched).
+
+Usage::
+
+    python benchmarks/embodiment_cost.py --num 4096 [--robots go2 g1] [--repeat 3] [--profile]
+
+The tables are markdown, in CPU time of this (single-threaded) process and in wall-clock time;
+the best of ``--repeat`` runs is reported for each stage. On a shared machine the CPU time is the
+fairer figure (wall-clock time also counts the time other processes held the cores). The last
+column, not part of the total, is ``write`` done from numpy arrays converted once per batch (what
+the backend could do instead of converting every env's rows from torch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import cProfile
+import os
+import platform
+import pstats
+import time
+from collections.abc import Callable
+from typing import Any
+
+import mujoco
+import torch
+
+from activeid.descriptions import describe
+from activeid.ground_truth import GroundTruth
+from activeid.randomization import EmbodimentSampler, write_model_fields
+from activeid.robots import ROBOT_NAMES, get_robot
+from activeid.robots.model import RobotModel, load_robot_model
+
+STAGES = ("sample", "model_fields", "write", "set_const", "ground_truth", "describe")
+TARGET_US = 100.0
+
+
+def _timed(fn: Callable[[], Any]) -> tuple[tuple[float, float], Any]:
+    """((wall, cpu) seconds, result) of ``fn()``; cpu is this process's CPU time."""
+    t, c = time.perf_counter(), time.process_time()
+    out = fn()
+    return (time.perf_counter() - t, time.process_time() - c), out
+
+
+def _write(models: list[mujoco.MjModel], fields: dict[str, torch.Tensor]) -> None:
+    """The write half of ``MujocoCpuBackend.write_fields`` for every env."""
+    for k, m in enumerate(models):
+        write_model_fields(
+            {name: getattr(m, name) for name in fields}, {n: v[k] for n, v in fields.items()}
+        )
+
+
+def _set_const(models: list[mujoco.MjModel], datas: list[mujoco.MjData]) -> None:
+    for m, d in zip(models, datas, strict=True):
+        mujoco.mj_setConst(m, d)
+
+
+def _write_numpy(models: list[mujoco.MjModel], fields: dict[str, torch.Tensor]) -> None:
+    """Alternative write: one torch -> numpy conversion per batch, then plain numpy copies."""
+    arrays = {n: v.detach().cpu().numpy() for n, v in fields.items()}
+    for k, m in enumerate(models):
+        for name, value in arrays.items():
+            getattr(m, name)[...] = value[k]
+
+
+def bench_robot(
+    robot: RobotModel, num: int, repeat: int, profile: bool
+) -> dict[str, tuple[float, float]]:
+    """(wall, cpu) seconds per embodiment of each stage (best of ``repeat``) for one robot."""
+    sampler = EmbodimentSampler(robot)
+    gt = GroundTruth(robot)
+    models = [copy.copy(robot.mjmodel) for _ in range(num)]
+    datas = [mujoco.MjData(m) for m in models]
+    best: dict[str, tuple[float, float]] = {}
+    for r in range(repeat):
+        gen = torch.Generator().manual_seed(r)
+        times: dict[str, tuple[float, float]] = {}
+        times["sample"], sample = _timed(lambda gen=gen: sampler.sample(num, gen))
+        times["model_fields"], fields = _timed(lambda sample=sample: sample.model_fields(robot))
+        times["write"], _ = _timed(lambda fields=fields: _write(models, fields))
+        times["set_const"], _ = _timed(lambda: _set_const(models, datas))
+        times["ground_truth"], truth = _timed(lambda sample=sample: gt.compute(sample))
+        times["describe"], _ = _timed(
+            lambda sample=sample, truth=truth: describe(robot, sample, truth)
+        )
+        times["write_numpy"], _ = _timed(lambda fields=fields: _write_numpy(models, fields))
+        for k, (wall, cpu) in times.items():
+            old = best.get(k, (float("inf"), float("inf")))
+            best[k] = (min(old[0], wall / num), min(old[1], cpu / num))
+    if profile:
+        sample = sampler.sample(num, torch.Generator().manual_seed(0))
+        fields = sample.model_fields(robot)
+        for stage, fn in (
+            ("write", lambda: _write(models, fields)),
+            ("ground_truth", lambda: gt.compute(sample)),
+        ):
+            prof = cProfile.Profile()
+            prof.runcall(fn)
+            print(f"\n### profile of {stage} ({robot.name}, N={num}): top by total time\n")
+            pstats.Stats(prof).sort_stats("tottime").print_stats(8)
+    return best
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print the markdown table."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--num", type=int, default=4096, help="embodiments per batch (default 4096)")
+    p.add_argument("--robots", nargs="+", default=list(ROBOT_NAMES), choices=ROBOT_NAMES)
+    p.add_argument("--repeat", type=int, default=3, help="runs per robot; the best is reported")
+    # One intra-op thread: on a 2-core box shared with the simulator, torch's thread pool costs
+    # more in synchronization than it gains on these small (N x B x 3) tensors.
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch intra-op threads (default 1; 0: torch's)"
+    )
+    p.add_argument(
+        "--profile", action="store_true", help="print a cProfile of write and ground_truth"
+    )
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    rows = []
+    for name in args.robots:
+        robot = load_robot_model(get_robot(name))
+        rows.append((robot, bench_robot(robot, args.num, args.repeat, args.profile)))
+
+    print(
+        f"\nMachine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs "
+        f"(torch threads {torch.get_num_threads()}), {platform.system()} {platform.release()}, "
+        f"Python {platform.python_version()}, torch {torch.__version__}, "
+        f"mujoco {mujoco.__version__}"
+    )
+    print(
+        f"N = {args.num} per batch, best of {args.repeat} per stage; load average "
+        f"{os.getloadavg()[0]:.1f} (other processes share the CPUs: CPU time is the fairer)\n"
+    )
+    for col, title in ((1, "CPU time"), (0, "wall-clock time")):
+        print(f"{title}, microseconds per embodiment:\n")
+        print("| robot | J | " + " | ".join(STAGES) + " | **total** | write from numpy (alt.) |")
+        print("|---|---:|" + "---:|" * (len(STAGES) + 2))
+        for robot, t in rows:
+            total = sum(t[s][col] for s in STAGES) * 1e6
+            cells = " | ".join(f"{t[s][col] * 1e6:.1f}" for s in STAGES)
+            flag = "" if total <= TARGET_US else " (over)"
+            print(
+                f"| {robot.name} | {robot.num_joints} | {cells} | **{total:.1f}**{flag} | "
+                f"{t['write_numpy'][col] * 1e6:.1f} |"
+            )
+        print()
+    print(f"\nTarget: {TARGET_US:.0f} us per embodiment in total.")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

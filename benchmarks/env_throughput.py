@@ -1,0 +1,358 @@
+"""Env throughput vs raw simulator stepping, per robot and number of envs (a markdown table).
+
+For each robot and ``N``:
+
+* **env**: ``LeggedEnv`` control steps per second (summed over envs) in a ``rand_action`` +
+  ``step_and_maybe_reset`` loop: random actions, torque-speed limits, observations, terminations,
+  resets with re-randomization (sampling, ground truth, descriptions, ``set_const``) included;
+* **raw**: ``backend.step(ctrl, SUBSTEPS)`` only, on the same backend (the same randomized
+  models, started from a fresh reset), holding the same ctrl (the nominal targets);
+* **env/raw**: the fraction of raw simulator speed the env keeps.
+
+On the CPU (``--backend mujoco``) a second table compares ways of raw-stepping the same per-env
+models: the backend's Python loop of ``mj_step`` per env, and ``mujoco.rollout`` (its C++
+thread pool, ``--nthread`` threads, one ``MjModel`` per env, ``nstep = SUBSTEPS``) called once per
+control step. Warp on CUDA is timed with ``torch.cuda.synchronize`` around each timer, after
+``--warmup`` steps (which also capture the CUDA graphs).
+
+Every results table ends with one line per row::
+
+    summary: card=<name> backend=<b> robot=<r> envs=<N> env_steps_per_s=<x> ...
+        ... raw_steps_per_s=<y> env_over_raw=<ratio>
+
+(one line in the output, wrapped here; the card name without spaces).
+
+Usage::
+
+    python benchmarks/env_throughput.py --num-envs 16 64 256 --steps 100
+    python benchmarks/env_throughput.py --backend warp --device cuda --num-envs 4096 8192 16384
+    python benchmarks/env_throughput.py --robots go2 --num-envs 64 --profile  # cProfile the env
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import platform
+import pstats
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import torch
+
+from activeid.envs import LeggedEnv
+from activeid.factory import make_env
+from activeid.robots import ROBOT_NAMES
+from activeid.robots.builder import SUBSTEPS
+
+
+@dataclass
+class Row:
+    """One measurement: env and raw control steps per second (summed over envs)."""
+
+    robot: str
+    num_envs: int
+    env_steps_per_s: float
+    raw_steps_per_s: float
+    resets_per_step: float
+
+    @property
+    def ratio(self) -> float:
+        """Env speed as a fraction of raw simulator speed."""
+        return self.env_steps_per_s / self.raw_steps_per_s
+
+
+def device_name(device: torch.device) -> str:
+    """The GPU's name (``torch.cuda.get_device_name``) or the CPU's model name."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _timed(
+    fn: Callable[[], None],
+    steps: int,
+    warmup: int,
+    device: torch.device,
+    repeats: int = 1,
+    setup: Callable[[], None] | None = None,
+) -> float:
+    """Best (smallest) seconds over ``repeats`` runs of ``steps`` calls of ``fn``.
+
+    Each run calls ``setup`` (if given), then ``fn`` ``warmup`` times untimed, then times ``steps``
+    calls, synchronizing CUDA around the timer. The best of several runs filters out the noise of
+    a shared machine.
+    """
+    best = float("inf")
+    for _ in range(repeats):
+        if setup is not None:
+            setup()
+        for _ in range(warmup):
+            fn()
+        _sync(device)
+        start = time.perf_counter()
+        for _ in range(steps):
+            fn()
+        _sync(device)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def bench_env(env: LeggedEnv, steps: int, warmup: int, repeats: int) -> tuple[float, float]:
+    """Env control steps per second, and episode ends per env step, of a random-action loop."""
+    state = {"td": env.reset()}
+    done = [0, 0]  # episode ends, env steps
+
+    def one() -> None:
+        td = env.rand_action(state["td"])
+        out, state["td"] = env.step_and_maybe_reset(td)
+        done[0] += int(out["next", "done"].sum())
+        done[1] += env.num_envs
+
+    seconds = _timed(one, steps, warmup, env.device, repeats)
+    return env.num_envs * steps / seconds, done[0] / done[1]
+
+
+def _random_targets(env: LeggedEnv, num: int) -> torch.Tensor:
+    """``(num, N, nu)`` PD targets of uniform random actions, as the env's random loop sends."""
+    sim = env.blocks[0].backend
+    g = torch.Generator().manual_seed(0)
+    a = 2 * torch.rand(num, env.num_envs, sim.nu, generator=g) - 1
+    q = env.q_nominal[:, : sim.nu].cpu() + env.action_scale[:, None].cpu() * a
+    return q.to(sim.device, sim.dtype)
+
+
+def bench_raw(env: LeggedEnv, steps: int, warmup: int, repeats: int) -> float:
+    """Raw ``backend.step`` control steps per second on the env's (randomized) backend.
+
+    The controls are random PD targets of the same distribution as the env loop's (one per
+    control step, precomputed), so that both loops see similar contact and solver work; every
+    run restarts from the same reset state.
+    """
+    env.reset()
+    sim = env.blocks[0].backend
+    qpos0, qvel0 = sim.qpos.clone(), sim.qvel.clone()
+    everyone = torch.ones(sim.num_envs, dtype=torch.bool, device=sim.device)
+    targets = _random_targets(env, steps + warmup)
+    k = [0]
+
+    def setup() -> None:
+        sim.reset(everyone, qpos0, qvel0)
+        k[0] = 0
+
+    def one() -> None:
+        sim.step(targets[k[0]], SUBSTEPS)
+        k[0] += 1
+
+    seconds = _timed(one, steps, warmup, env.device, repeats, setup)
+    return env.num_envs * steps / seconds
+
+
+def bench_cpu_rollout(
+    env: LeggedEnv, steps: int, nthread: int, repeats: int
+) -> tuple[float, float]:
+    """CPU raw stepping: per-env ``mj_step`` loop vs ``mujoco.rollout`` with ``nthread`` threads.
+
+    Both step the backend's per-env randomized models from the same reset state with the same
+    random PD targets (:func:`bench_raw`), ``SUBSTEPS`` physics steps per control step.
+    ``rollout`` is called once per control step (as an env would), from the full physics state
+    its previous call returned; it starts each call from a zero warm start (``initial_warmstart``
+    is not carried over), the only difference in work.
+
+    Returns:
+        Control steps per second (summed over envs) of the loop and of ``rollout``.
+    """
+    from mujoco import rollout
+
+    env.reset()
+    sim = env.blocks[0].backend
+    models = sim.models
+    n = len(models)
+    targets = _random_targets(env, steps + 2).double().numpy()
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    nstate = mujoco.mj_stateSize(models[0], spec)
+    state0 = np.empty((n, nstate))
+    for i, (m, d) in enumerate(zip(models, sim.datas, strict=True)):
+        mujoco.mj_getState(m, d, state0[i], spec)
+    loop_datas = [mujoco.MjData(m) for m in models]
+    k = [0]
+
+    def setup_loop() -> None:
+        for m, d, s in zip(models, loop_datas, state0, strict=True):
+            mujoco.mj_resetData(m, d)
+            mujoco.mj_setState(m, d, s, spec)
+        k[0] = 0
+
+    def loop() -> None:
+        ctrl = targets[k[0]]
+        for i, (m, d) in enumerate(zip(models, loop_datas, strict=True)):
+            d.ctrl[:] = ctrl[i]
+            for _ in range(SUBSTEPS):
+                mujoco.mj_step(m, d)
+        k[0] += 1
+
+    t_loop = _timed(loop, steps, 2, torch.device("cpu"), repeats, setup_loop)
+
+    thread_datas = [mujoco.MjData(models[0]) for _ in range(nthread)]
+    out = np.empty((n, SUBSTEPS, nstate))
+    current = {"state": state0.copy()}
+    # One chunk per thread: the default (nbatch / (10 nthread)) makes tiny tasks for 4 substeps.
+    chunk = max(1, -(-n // nthread))
+
+    def setup_roll() -> None:
+        current["state"] = state0.copy()
+        k[0] = 0
+
+    with rollout.Rollout(nthread=nthread) as pool:
+
+        def roll() -> None:
+            control = np.repeat(targets[k[0]][:, None, :], SUBSTEPS, axis=1)
+            pool.rollout(
+                models,
+                thread_datas,
+                current["state"],
+                control,
+                nstep=SUBSTEPS,
+                state=out,
+                skip_checks=True,
+                chunk_size=chunk,
+            )
+            current["state"] = out[:, -1].copy()
+            k[0] += 1
+
+        t_roll = _timed(roll, steps, 2, torch.device("cpu"), repeats, setup_roll)
+    return n * steps / t_loop, n * steps / t_roll
+
+
+def profile_env(env: LeggedEnv, steps: int, top: int = 25) -> str:
+    """Profile ``steps`` env steps with cProfile (cumulative time), as text."""
+    td = env.reset()
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(steps):
+        td = env.rand_action(td)
+        _, td = env.step_and_maybe_reset(td)
+    prof.disable()
+    buf = io.StringIO()
+    stats = pstats.Stats(prof, stream=buf).sort_stats("tottime")
+    stats.print_stats(top)
+    return buf.getvalue()
+
+
+def _fmt(x: float) -> str:
+    return f"{x:,.0f}"
+
+
+def print_table(rows: Sequence[Row], card: str, backend: str) -> None:
+    """The env-vs-raw markdown table, ending with one ``summary:`` line per row."""
+    print(f"\n### Env vs raw simulator throughput ({backend}, {card})\n")
+    print("| robot | envs | env steps/s | raw steps/s | env/raw | episode ends per env step |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        print(
+            f"| {r.robot} | {r.num_envs} | {_fmt(r.env_steps_per_s)} | {_fmt(r.raw_steps_per_s)} "
+            f"| {r.ratio:.2f} | {r.resets_per_step:.3f} |"
+        )
+    print()
+    card_id = card.replace(" ", "")
+    for r in rows:
+        print(
+            f"summary: card={card_id} backend={backend} robot={r.robot} envs={r.num_envs} "
+            f"env_steps_per_s={r.env_steps_per_s:.1f} raw_steps_per_s={r.raw_steps_per_s:.1f} "
+            f"env_over_raw={r.ratio:.3f}"
+        )
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Parse the options, run the benchmarks and print the tables."""
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--backend", default="mujoco", choices=("mujoco", "warp"))
+    p.add_argument("--device", default=None, help="torch device (default: cpu, cuda for warp)")
+    p.add_argument("--robots", nargs="+", default=list(ROBOT_NAMES))
+    p.add_argument("--num-envs", nargs="+", type=int, default=[16, 64, 256])
+    p.add_argument("--steps", type=int, default=100, help="timed control steps per measurement")
+    p.add_argument("--warmup", type=int, default=None, help="untimed steps first (5 CPU, 50 CUDA)")
+    p.add_argument("--episode-length-s", type=float, default=20.0)
+    p.add_argument("--nthread", type=int, default=2, help="mujoco.rollout threads (CPU table)")
+    p.add_argument("--no-rollout", action="store_true", help="skip the CPU mj_step/rollout table")
+    p.add_argument("--profile", action="store_true", help="cProfile the env loop of the first case")
+    p.add_argument("--repeats", type=int, default=3, help="runs per measurement; the best counts")
+    p.add_argument(
+        "--torch-threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads (0: leave torch's default). The env's tensors are small; "
+        "with more threads than free cores, OpenMP barriers make each op milliseconds slow",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+
+    if args.torch_threads > 0:
+        torch.set_num_threads(args.torch_threads)
+    device = torch.device(args.device or ("cuda" if args.backend == "warp" else "cpu"))
+    warmup = args.warmup if args.warmup is not None else (50 if device.type == "cuda" else 5)
+    card = device_name(device)
+    print(
+        f"device: {card} | backend: {args.backend} | torch {torch.__version__} | "
+        f"mujoco {mujoco.__version__} | torch threads {torch.get_num_threads()} | "
+        f"steps {args.steps} (+{warmup} warm-up) | substeps {SUBSTEPS}"
+    )
+
+    rows: list[Row] = []
+    rollout_rows: list[tuple[str, int, float, float]] = []
+    for robot in args.robots:
+        for n in args.num_envs:
+            env = make_env(
+                backend=args.backend,
+                robots=(robot,),
+                num_envs=n,
+                device=str(device),
+                seed=args.seed,
+                episode_length_s=args.episode_length_s,
+            )
+            if args.profile and not rows:
+                print(f"\n### cProfile: {robot}, {n} envs, {args.steps} steps (by own time)\n")
+                print("```\n" + profile_env(env, args.steps) + "```")
+            env_sps, resets = bench_env(env, args.steps, warmup, args.repeats)
+            raw_sps = bench_raw(env, args.steps, warmup, args.repeats)
+            rows.append(Row(robot, n, env_sps, raw_sps, resets))
+            if args.backend == "mujoco" and not args.no_rollout:
+                rollout_rows.append(
+                    (robot, n, *bench_cpu_rollout(env, args.steps, args.nthread, args.repeats))
+                )
+            print(f"  {robot} N={n}: env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s", flush=True)
+            del env
+
+    print_table(rows, card, args.backend)
+    if rollout_rows:
+        print(
+            f"\n### CPU raw stepping: per-env mj_step loop vs mujoco.rollout "
+            f"(nthread={args.nthread}, {card})\n"
+        )
+        print("| robot | envs | mj_step loop steps/s | rollout steps/s | rollout/loop |")
+        print("| --- | ---: | ---: | ---: | ---: |")
+        for robot, n, loop_sps, roll_sps in rollout_rows:
+            speedup = roll_sps / loop_sps
+            print(f"| {robot} | {n} | {_fmt(loop_sps)} | {_fmt(roll_sps)} | {speedup:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

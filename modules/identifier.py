@@ -1,0 +1,405 @@
+"""The embodiment identification network: a history-augmented URMA with a GRU core.
+
+Per time step, a URMA :class:`~activeid.modules.urma.JointEncoder` pools the joints (nominal
+description and joint state) into a fixed-size latent, which joins the general state and nominal
+general description in an embedding MLP. A TorchRL :class:`~torchrl.modules.GRUModule` integrates
+the embeddings over the episode (reset where ``is_init`` is set). Two heads read the GRU output:
+
+* a per-joint head built like URMA's v1 decoder (:class:`~activeid.modules.urma.JointDecoder`),
+  one vector of width ``Dj`` per joint, exactly 0 at padded joints;
+* an MLP head for the ``Dg`` general parameters.
+
+By default (``residual=True``) both heads predict a correction to the nominal description, so an
+untrained identifier already predicts the nominal robot and fields that are not randomized are
+learned trivially. Predictions are in normalized units (:mod:`activeid.descriptions`);
+:func:`predictions_to_physical` converts them.
+
+Wiring with an env (TorchRL's recurrent pattern): the env needs an ``InitTracker`` and the
+identifier's primer, ``env.append_transform(identifier.make_tensordict_primer())``, and the
+collector's policy must run the identifier each step (e.g. ``TensorDictSequential(identifier,
+actor)``) so that its recurrent state travels under ``("next", IDENTIFIER_HIDDEN)`` and is stored in
+the rollout. :class:`~activeid.modules.loss.IdentificationLoss` replays a stored ``(N, T)``
+sequence in recurrent mode from the stored start state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.envs.transforms import TensorDictPrimer
+from torchrl.modules import GRUModule
+
+from activeid import keys as K
+from activeid.descriptions import (
+    GENERAL_DESCRIPTION_DIM,
+    GENERAL_NORMALIZER,
+    JOINT_DESCRIPTION_DIM,
+    JOINT_NORMALIZER,
+)
+
+from .urma import JointDecoder, JointEncoder, mlp
+
+__all__ = [
+    "IdentificationNet",
+    "IdentifierKeys",
+    "make_identifier",
+    "predictions_to_physical",
+]
+
+
+def _next(key: NestedKey) -> tuple[str, ...]:
+    return ("next", *((key,) if isinstance(key, str) else key))
+
+
+@dataclass(frozen=True)
+class IdentifierKeys:
+    """TensorDict keys read and written by :class:`IdentificationNet` (defaults: ``activeid.keys``).
+
+    Attributes:
+        joint_description: ``(N, J, Dj)`` nominal joint descriptions (input).
+        joint_state: ``(N, J, Sj)`` joint states (input).
+        joint_mask: ``(N, J)`` bool joint mask (input).
+        general_state: ``(N, So)`` general state (input).
+        general_description: ``(N, Dg)`` nominal general description (input).
+        hidden: ``(N, L, H)`` GRU state (input; the output goes to ``("next", hidden)``).
+        pred_joint: ``(N, J, Dj)`` normalized joint prediction (output).
+        pred_general: ``(N, Dg)`` normalized general prediction (output).
+        embedding: Intermediate GRU input (not kept in the output).
+        joint_latent: Intermediate per-joint state latent (not kept in the output).
+        core: Intermediate GRU output (not kept in the output).
+    """
+
+    joint_description: NestedKey = K.NOMINAL_JOINT_DESCRIPTION
+    joint_state: NestedKey = K.JOINT_STATE
+    joint_mask: NestedKey = K.JOINT_MASK
+    general_state: NestedKey = K.GENERAL_STATE
+    general_description: NestedKey = K.NOMINAL_GENERAL_DESCRIPTION
+    hidden: NestedKey = K.IDENTIFIER_HIDDEN
+    pred_joint: NestedKey = K.PRED_JOINT
+    pred_general: NestedKey = K.PRED_GENERAL
+    # Top-level private keys: an intermediate nested under "identifier" would be carried into the
+    # output with the whole sub-tensordict of the prediction keys.
+    embedding: NestedKey = "_identifier_embedding"
+    joint_latent: NestedKey = "_identifier_joint_latent"
+    core: NestedKey = "_identifier_core"
+
+    @classmethod
+    def make(
+        cls, overrides: IdentifierKeys | Mapping[str, NestedKey] | None = None
+    ) -> IdentifierKeys:
+        """Build keys from defaults plus overrides.
+
+        Args:
+            overrides: An :class:`IdentifierKeys`, a mapping from field name to key, or None.
+
+        Returns:
+            The keys.
+
+        Raises:
+            ValueError: For an unknown field name (the message lists the valid ones).
+        """
+        if isinstance(overrides, IdentifierKeys):
+            return overrides
+        overrides = dict(overrides or {})
+        valid = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(overrides) - valid
+        if unknown:
+            raise ValueError(
+                f"Unknown identifier key names {sorted(unknown)}; valid: {sorted(valid)}."
+            )
+        return cls(**overrides)
+
+
+class _Encoder(nn.Module):
+    """Per-step URMA encoder: pooled joints plus general inputs -> GRU input embedding."""
+
+    def __init__(
+        self,
+        joint_description_dim: int,
+        joint_state_dim: int,
+        general_state_dim: int,
+        general_description_dim: int,
+        num_slots: int,
+        latent_dim: int,
+        encoder_hidden: int | None,
+        embed_dim: int,
+        state_in_attention: bool,
+        tau_min: float,
+    ) -> None:
+        super().__init__()
+        self.joints = JointEncoder(
+            joint_description_dim,
+            joint_state_dim,
+            num_slots,
+            latent_dim,
+            encoder_hidden,
+            state_in_attention,
+            tau_min,
+        )
+        in_dim = self.joints.output_dim + general_state_dim + general_description_dim
+        # Linear -> LayerNorm -> ELU, as the GRU input layer of the author's PPO-GRU.
+        self.embed = mlp(in_dim, (), embed_dim, out_gain=2.0**0.5)
+        self.embed_norm = nn.Sequential(nn.LayerNorm(embed_dim), nn.ELU())
+
+    def forward(
+        self,
+        joint_description: torch.Tensor,
+        joint_state: torch.Tensor,
+        joint_mask: torch.Tensor,
+        general_state: torch.Tensor,
+        general_description: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        pooled, _, latent = self.joints(joint_description, joint_state, joint_mask)
+        x = self.embed(torch.cat([pooled, general_state, general_description], -1))
+        return self.embed_norm(x), latent
+
+
+class _Heads(nn.Module):
+    """GRU output -> normalized joint (URMA decoder) and general (MLP) predictions."""
+
+    def __init__(
+        self,
+        hidden_size: int,
+        joint_description_dim: int,
+        general_description_dim: int,
+        latent_dim: int,
+        decoder_hidden: int,
+        general_hidden: Sequence[int],
+        residual: bool,
+    ) -> None:
+        super().__init__()
+        self.residual = residual
+        self.core_norm = nn.Sequential(nn.LayerNorm(hidden_size), nn.ELU())
+        self.joint = JointDecoder(
+            hidden_size,
+            joint_description_dim,
+            joint_description_dim,
+            latent_dim,
+            decoder_hidden,
+            out_gain=0.01,
+        )
+        self.general = mlp(hidden_size, general_hidden, general_description_dim, out_gain=0.01)
+
+    def forward(
+        self,
+        core: torch.Tensor,
+        joint_description: torch.Tensor,
+        joint_mask: torch.Tensor,
+        joint_latent: torch.Tensor,
+        general_description: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        core = self.core_norm(core)
+        pred_joint, _ = self.joint(core, joint_description, joint_mask, joint_latent)
+        pred_general = self.general(core)
+        if self.residual:
+            pred_joint = pred_joint + torch.where(joint_mask.unsqueeze(-1), joint_description, 0.0)
+            pred_general = pred_general + general_description
+        return pred_joint, pred_general
+
+
+class _ResetHidden(TensorDictModuleBase):
+    """Zero the stored GRU state where ``is_init`` is set, in every mode.
+
+    TorchRL's ``GRUModule`` zeroes it in single-step mode but, in recurrent mode, restarts each
+    trajectory segment from the state *stored* at its ``is_init`` step. Collected data stores zeros
+    there (the primer resets them), but zeroing here makes both modes agree on any data.
+    """
+
+    def __init__(self, hidden_key: NestedKey) -> None:
+        super().__init__()
+        self.hidden_key = hidden_key
+        self.in_keys = [hidden_key, K.IS_INIT]
+        self.out_keys = [hidden_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        hidden = tensordict.get(self.hidden_key, None)
+        is_init = tensordict.get(K.IS_INIT, None)
+        if hidden is not None and is_init is not None:
+            reset = is_init.reshape(*is_init.shape[:-1], 1, 1)
+            tensordict.set(self.hidden_key, torch.where(reset, 0.0, hidden))
+        return tensordict
+
+
+class IdentificationNet(TensorDictSequential):
+    """History-augmented URMA that predicts the true embodiment (normalized descriptions).
+
+    A :class:`~tensordict.nn.TensorDictSequential` of encoder -> ``GRUModule`` -> heads. It reads
+    the observation keys, ``is_init`` and the GRU state ``keys.hidden``; it writes
+    ``keys.pred_joint`` ``(..., J, Dj)``, ``keys.pred_general`` ``(..., Dg)`` and
+    ``("next", keys.hidden)`` ``(..., L, H)``. Single-step by default; inside
+    ``torchrl.modules.set_recurrent_mode(True)`` (which every TorchRL ``LossModule.forward`` sets)
+    it runs over the last batch dimension as time.
+
+    Args:
+        joint_description_dim: ``Dj``.
+        joint_state_dim: ``Sj``.
+        general_state_dim: ``So``.
+        general_description_dim: ``Dg``.
+        num_slots: Encoder latent slots ``S``.
+        latent_dim: Encoder state latent width ``L``.
+        encoder_hidden: Hidden width of the encoder's attention MLP (default ``num_slots``).
+        embed_dim: GRU input width.
+        hidden_size: GRU hidden width ``H``.
+        num_layers: GRU layers.
+        decoder_hidden: Width of the joint head's description latent and hidden layer.
+        general_hidden: Hidden widths of the general head MLP.
+        state_in_attention: URMAv2 attention on ``[description, state]`` (True) or v1 (False).
+        tau_min: Lower bound of the encoder's softmax temperature.
+        residual: Predict a correction to the nominal description (True) or the description itself.
+        recurrent_backend: ``GRUModule`` backend in recurrent mode (``"pad"``, ``"scan"`` or
+            ``"auto"``).
+        keys: Key overrides (:class:`IdentifierKeys` or a mapping of its field names).
+    """
+
+    def __init__(
+        self,
+        *,
+        joint_description_dim: int = JOINT_DESCRIPTION_DIM,
+        joint_state_dim: int = K.JOINT_STATE_DIM,
+        general_state_dim: int = K.GENERAL_STATE_DIM,
+        general_description_dim: int = GENERAL_DESCRIPTION_DIM,
+        num_slots: int = 64,
+        latent_dim: int = 4,
+        encoder_hidden: int | None = None,
+        embed_dim: int = 128,
+        hidden_size: int = 128,
+        num_layers: int = 1,
+        decoder_hidden: int = 64,
+        general_hidden: Sequence[int] = (128,),
+        state_in_attention: bool = True,
+        tau_min: float = 0.025,
+        residual: bool = True,
+        recurrent_backend: Literal["auto", "pad", "scan"] = "pad",
+        keys: IdentifierKeys | Mapping[str, NestedKey] | None = None,
+    ) -> None:
+        k = IdentifierKeys.make(keys)
+        observations = [
+            k.joint_description,
+            k.joint_state,
+            k.joint_mask,
+            k.general_state,
+            k.general_description,
+        ]
+        encoder = TensorDictModule(
+            _Encoder(
+                joint_description_dim,
+                joint_state_dim,
+                general_state_dim,
+                general_description_dim,
+                num_slots,
+                latent_dim,
+                encoder_hidden,
+                embed_dim,
+                state_in_attention,
+                tau_min,
+            ),
+            in_keys=observations,
+            out_keys=[k.embedding, k.joint_latent],
+        )
+        gru = GRUModule(
+            input_size=embed_dim,
+            hidden_size=hidden_size,
+            num_layers=num_layers,
+            recurrent_backend=recurrent_backend,
+            in_keys=[k.embedding, k.hidden, K.IS_INIT],
+            out_keys=[k.core, _next(k.hidden)],
+        )
+        heads = TensorDictModule(
+            _Heads(
+                hidden_size,
+                joint_description_dim,
+                general_description_dim,
+                latent_dim,
+                decoder_hidden,
+                general_hidden,
+                residual,
+            ),
+            in_keys=[
+                k.core,
+                k.joint_description,
+                k.joint_mask,
+                k.joint_latent,
+                k.general_description,
+            ],
+            out_keys=[k.pred_joint, k.pred_general],
+        )
+        super().__init__(
+            encoder,
+            _ResetHidden(k.hidden),
+            gru,
+            heads,
+            selected_out_keys=[k.pred_joint, k.pred_general, _next(k.hidden)],
+        )
+        self.keys = k
+        self.hidden_size = hidden_size
+        self.num_layers = num_layers
+
+    @property
+    def gru(self) -> GRUModule:
+        """The wrapped :class:`~torchrl.modules.GRUModule`."""
+        return self.module[2]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The env transform that adds (and resets to zero) the GRU state ``keys.hidden``.
+
+        Returns:
+            A :class:`~torchrl.envs.transforms.TensorDictPrimer` for ``(L, H)`` per env.
+        """
+        return self.gru.make_tensordict_primer()
+
+    def initial_hidden(self, *batch: int, device: torch.device | str | None = None) -> torch.Tensor:
+        """Zero GRU state of shape ``(*batch, L, H)``.
+
+        Args:
+            *batch: Batch dimensions.
+            device: Device of the tensor.
+
+        Returns:
+            The zero state.
+        """
+        return torch.zeros(*batch, self.num_layers, self.hidden_size, device=device)
+
+
+def predictions_to_physical(
+    pred_joint: torch.Tensor,
+    pred_general: torch.Tensor,
+    joint_mask: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Convert normalized predictions to physical (SI) units.
+
+    Args:
+        pred_joint: ``(..., J, Dj)`` normalized joint prediction.
+        pred_general: ``(..., Dg)`` normalized general prediction.
+        joint_mask: ``(..., J)`` bool; padded joints are set to 0 when given.
+
+    Returns:
+        ``(..., J, Dj)`` and ``(..., Dg)`` in the units of :data:`activeid.descriptions.JOINT_UNITS`
+        and :data:`activeid.descriptions.GENERAL_UNITS`.
+    """
+    joint = JOINT_NORMALIZER.denormalize(pred_joint)
+    if joint_mask is not None:
+        joint = torch.where(joint_mask.unsqueeze(-1), joint, 0.0)
+    return joint, GENERAL_NORMALIZER.denormalize(pred_general)
+
+
+def make_identifier(
+    *, keys: IdentifierKeys | Mapping[str, NestedKey] | None = None, **kwargs: Any
+) -> IdentificationNet:
+    """Build an :class:`IdentificationNet`.
+
+    Args:
+        keys: Key overrides (:class:`IdentifierKeys` or a mapping of its field names).
+        **kwargs: Other arguments of :class:`IdentificationNet`.
+
+    Returns:
+        The identifier (single-step mode; see :class:`IdentificationNet` for recurrent use).
+    """
+    return IdentificationNet(keys=keys, **kwargs)

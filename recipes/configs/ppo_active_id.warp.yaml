@@ -1,0 +1,26 @@
+# Paper-scale settings, merged when backend=warp (the authors' PPO defaults, method.md §5):
+# 4096 envs x 128 steps per update, 16 minibatches, 10 epochs, lr 4e-4 annealed, gamma 0.99,
+# lambda 0.9, clip 0.1, grad clip 5, 2e9 steps in total.
+device: cuda
+env:
+  num_envs: 4096
+policy:
+  num_slots: 64
+  core_hidden: [512, 256, 128]
+  decoder_hidden: 64
+identifier:
+  num_slots: 64
+  encoder_hidden: 256
+  gru_hidden: 256
+  decoder_hidden: 128
+loss:
+  ppo_epochs: 10
+  num_minibatches: 16
+collector:
+  rollout_steps: 128
+  total_frames: 2000000000
+checkpoint:
+  every: 50
+eval:
+  num_embodiments: 64
+  baseline_iterations: 50

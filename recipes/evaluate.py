@@ -1,0 +1,59 @@
+"""Evaluate a trained identifier on held-out embodiments, against passive baselines.
+
+    python recipes/evaluate.py checkpoint=runs/ppo_active_id/checkpoint.pt [out=DIR] [eval.num_embodiments=8 ...]
+
+Uses the configuration saved in the checkpoint; ``key=value`` items override it (e.g. ``eval.*``,
+``device``). Prints a table (final error per robot and parameter, active vs hold / random / sine)
+and writes ``table.txt``, ``final_errors.csv`` (all fields), ``errors_over_time.csv`` and
+``identification_errors.png`` into ``out`` (default: beside the checkpoint, ``eval/``).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from activeid.checkpoint import load_checkpoint
+from activeid.config import ConfigError, ExperimentCfg, validate
+from activeid.evaluation import METHODS, evaluate_method, train_baseline, write_report
+from activeid.training import ActiveIdTrainer
+
+
+def main(argv: list[str]) -> int:
+    extra = dict(a.split("=", 1) for a in argv if a.split("=", 1)[0] in ("checkpoint", "out", "methods"))
+    rest = [a for a in argv if a.split("=", 1)[0] not in extra]
+    if "checkpoint" not in extra:
+        print("usage: evaluate.py checkpoint=PATH [out=DIR] [methods=active,hold,random,sine] [key=value ...]", file=sys.stderr)
+        return 2
+    try:
+        state = load_checkpoint(extra["checkpoint"])
+        cfg = OmegaConf.merge(OmegaConf.structured(ExperimentCfg), state["config"], OmegaConf.from_dotlist(rest))
+        validate(cfg)
+    except (ConfigError, FileNotFoundError, Exception) as err:  # one line, no traceback wall
+        print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
+        return 2
+    if cfg.eval.seed == cfg.seed:
+        print("error: eval.seed must differ from the training seed (held-out embodiments)", file=sys.stderr)
+        return 2
+    methods = extra.get("methods", ",".join(METHODS)).split(",")
+    out = Path(extra.get("out", Path(extra["checkpoint"]).parent / "eval"))
+    results = []
+    for method in methods:
+        if method == "active":
+            trainer = ActiveIdTrainer(cfg)
+            trainer.load_state_dict(state, networks_only=True)
+        else:
+            print(f"training the {method} baseline's identifier ({cfg.eval.baseline_iterations} iterations)")
+            trainer = train_baseline(cfg, method, progress=True)
+        results.append(evaluate_method(trainer, cfg, method))
+        print(f"evaluated {method}")
+    table = write_report(results, out)
+    print(table)
+    print(f"wrote {out}/table.txt, final_errors.csv, errors_over_time.csv, identification_errors.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

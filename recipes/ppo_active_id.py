@@ -1,0 +1,78 @@
+"""Train active embodiment identification with PPO (TorchRL) on CPU MuJoCo or MuJoCo-Warp.
+
+    python recipes/ppo_active_id.py                       # small CPU default (backend=mujoco)
+    python recipes/ppo_active_id.py backend=warp          # paper scale on a GPU
+    python recipes/ppo_active_id.py robots=[go2,g1] env.num_envs=16 loss.clip_epsilon=0.2
+    python recipes/ppo_active_id.py resume=runs/ppo_active_id/checkpoint.pt
+
+Configuration: recipes/configs/ppo_active_id.yaml (+ .warp.yaml for backend=warp) and the schema
+in activeid/config.py. Writes to logger.log_dir/logger.exp_name: the effective config, CSV (or
+TensorBoard) scalars and checkpoints (atomic; also on SIGINT/SIGTERM).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from omegaconf import OmegaConf
+from tqdm import tqdm
+
+from activeid.checkpoint import StopRequest, load_checkpoint, save_checkpoint
+from activeid.config import ConfigError, load_cfg
+from activeid.training import ActiveIdTrainer
+
+CONFIG = Path(__file__).resolve().parent / "configs" / "ppo_active_id.yaml"
+SUMMARY = ("reward_id", "mse_joint", "mse_general", "steps_per_s")
+
+
+def main(argv: list[str]) -> int:
+    try:
+        cfg = load_cfg(CONFIG, argv)
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+    run_dir = Path(cfg.logger.log_dir) / cfg.logger.exp_name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+    ckpt_path = Path(cfg.checkpoint_path) if cfg.checkpoint_path else run_dir / "checkpoint.pt"
+
+    trainer = ActiveIdTrainer(cfg)
+    if cfg.resume:
+        trainer.load_state_dict(load_checkpoint(cfg.resume))
+        print(f"resumed from {cfg.resume} at iteration {trainer.iteration} ({trainer.frames} frames)")
+    logger = None
+    if cfg.logger.backend:
+        from torchrl.record.loggers import get_logger
+
+        logger = get_logger(cfg.logger.backend, logger_name=str(cfg.logger.log_dir), experiment_name=cfg.logger.exp_name)
+
+    last = trainer.total_iterations
+    if cfg.collector.run_iterations > 0:
+        last = min(last, trainer.iteration + cfg.collector.run_iterations)
+    first_metrics = None
+    bar = tqdm(total=last * trainer.frames_per_iteration, initial=trainer.frames, unit="step",
+               disable=not cfg.logger.progress_bar, dynamic_ncols=True)
+    with StopRequest() as stop:
+        while trainer.iteration < last and not stop.requested:
+            metrics = trainer.iteration_step()
+            first_metrics = first_metrics or metrics
+            if logger is not None:
+                for name, value in metrics.items():
+                    logger.log_scalar(name, value, step=trainer.frames)
+            bar.update(trainer.frames_per_iteration)
+            bar.set_postfix({k: f"{metrics[k]:.3g}" for k in SUMMARY})
+            if trainer.iteration % cfg.checkpoint.every == 0:
+                save_checkpoint(ckpt_path, trainer.state_dict())
+    bar.close()
+    save_checkpoint(ckpt_path, trainer.state_dict())
+    if first_metrics is not None:
+        print("            " + "  ".join(f"{k:>12}" for k in SUMMARY))
+        print("first iter  " + "  ".join(f"{first_metrics[k]:12.4g}" for k in SUMMARY))
+        print("last iter   " + "  ".join(f"{metrics[k]:12.4g}" for k in SUMMARY))
+    print(f"iteration {trainer.iteration}, {trainer.frames} frames; checkpoint: {ckpt_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,388 @@
+"""Behavior of :class:`activeid.envs.LeggedEnv` on the CPU MuJoCo backend.
+
+Covers the TorchRL contract (specs, rollouts, transforms, collectors), partial resets and
+per-row re-randomization, determinism, the handling of bad actions and bad states, the three
+ways an episode ends (truncation, falls, divergence), the actuation parameters acting on the
+dynamics, and the factory's errors. Every env is tiny (N <= 4, <= 20 steps).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from activeid import keys
+from activeid.envs import LeggedEnv
+
+# Not ``activeid.make_env``: under pytest's default import mode the test folder ``tests/activeid``
+# (on sys.path through ``tests/conftest.py``) shadows the package's ``__init__`` as a namespace.
+from activeid.factory import make_env
+
+_NO_RANDOMIZATION = {"enabled": False}
+
+
+def _make(
+    num_envs: int = 2, robots: tuple[str, ...] = ("go2",), seed: int = 0, **options: object
+) -> LeggedEnv:
+    """A CPU env of ``num_envs`` envs (the factory, so that its defaults are what is tested)."""
+    return make_env(backend="mujoco", robots=robots, num_envs=num_envs, seed=seed, **options)
+
+
+def _actions(env: LeggedEnv, steps: int, seed: int = 0, scale: float = 1.0) -> torch.Tensor:
+    """``(steps, N, J)`` reproducible uniform actions in ``[-scale, scale]``."""
+    g = torch.Generator().manual_seed(seed)
+    return scale * (2 * torch.rand(steps, env.num_envs, env.max_joints, generator=g) - 1)
+
+
+def _run(env: LeggedEnv, actions: torch.Tensor, td: TensorDictBase | None = None) -> TensorDictBase:
+    """Reset (unless ``td`` is given), then ``step_and_maybe_reset`` through ``actions``.
+
+    Returns the stacked step outputs ``(N, T)`` (TorchRL rollout layout); the root tensordict
+    for the next step is ``env.last_td`` (set here).
+    """
+    td = env.reset() if td is None else td
+    out = []
+    for a in actions:
+        td.set(keys.ACTION, a.clone())
+        step, td = env.step_and_maybe_reset(td)
+        out.append(step)
+    env.last_td = td
+    return torch.stack(out, dim=1)
+
+
+def _partial_reset(env: LeggedEnv, rows: list[bool]) -> TensorDictBase:
+    """Reset the ``rows`` of ``env`` the TorchRL way: the current tensordict plus ``"_reset"``.
+
+    TorchRL fills the rows that are not reset from the input tensordict, so it must be the full
+    current one (as in ``step_and_maybe_reset``).
+    """
+    td = env.last_td.exclude(keys.ACTION)
+    td.set("_reset", torch.tensor(rows)[:, None])
+    out = env.reset(td)
+    env.last_td = out
+    return out
+
+
+def _inject(
+    env: LeggedEnv, row: int, qpos: torch.Tensor | None = None, qvel: torch.Tensor | None = None
+) -> None:
+    """Overwrite the simulator state of one row (block 0) through the backend's ``reset``."""
+    sim = env.blocks[0].backend
+    new_qpos, new_qvel = sim.qpos.clone(), sim.qvel.clone()
+    if qpos is not None:
+        new_qpos[row] = qpos
+    if qvel is not None:
+        new_qvel[row] = qvel
+    mask = torch.zeros(sim.num_envs, dtype=torch.bool)
+    mask[row] = True
+    sim.reset(mask, new_qpos, new_qvel)
+
+
+def _current(env: LeggedEnv) -> TensorDictBase:
+    """The env's observation of its current state (no step, no reset)."""
+    zero = torch.zeros(env.num_envs, 1, dtype=torch.int64)
+    return env._observe(zero, zero.clone())
+
+
+# ----------------------------------------------------------------------------------- specs
+def test_env_check_specs_single_robot() -> None:
+    """check_env_specs passes for a single-robot (go2) env."""
+    env = _make(2)
+    check_env_specs(env, seed=None)
+
+
+def test_env_check_specs_multi_robot_padded() -> None:
+    """check_env_specs passes for go2 + g1, padded to J = 29 with the right joint masks."""
+    env = _make(2, robots=("go2", "g1"))
+    assert env.max_joints == 29
+    check_env_specs(env, seed=None)
+    td = env.reset()
+    mask = td[keys.JOINT_MASK]
+    assert mask[0].sum() == 12 and mask[1].sum() == 29
+    assert td[keys.ROBOT_ID].tolist() == [0, 1]
+    assert (td[keys.JOINT_STATE][0, 12:] == 0).all()
+    assert (td[keys.TRUE_JOINT_DESCRIPTION][0, 12:] == 0).all()
+
+
+def test_env_rollout_finite() -> None:
+    """A 10-step random rollout has finite observations, rewards and targets."""
+    env = _make(2, robots=("go2", "g1"))
+    r = env.rollout(10, break_when_any_done=False)
+    assert r.batch_size == torch.Size([2, 10])
+    for key, value in r.items(include_nested=True, leaves_only=True):
+        if value.is_floating_point():
+            assert torch.isfinite(value).all(), key
+
+
+# ---------------------------------------------------------------------------- partial reset
+def test_env_partial_reset_only_touches_masked_row() -> None:
+    """A ``_reset`` on one row re-samples only that row's state, step count and embodiment."""
+    env = _make(3)
+    td = env.reset()
+    _run(env, _actions(env, 4), td)
+    sim = env.blocks[0].backend
+    before = _current(env)
+    qpos_before, mass_before = sim.qpos, sim.read_field("body_mass")
+    assert (before[keys.STEP_COUNT] == 4).all()
+
+    reset = torch.tensor([False, True, False])
+    after = _partial_reset(env, reset.tolist())
+    qpos_after, mass_after = sim.qpos, sim.read_field("body_mass")
+
+    keep = ~reset
+    assert after[keys.STEP_COUNT].flatten().tolist() == [4, 0, 4]
+    assert torch.equal(qpos_after[keep], qpos_before[keep])
+    assert not torch.allclose(qpos_after[1], qpos_before[1])
+    assert torch.equal(mass_after[keep], mass_before[keep])
+    assert not torch.allclose(mass_after[1], mass_before[1])
+    for key in (
+        keys.TRUE_JOINT_DESCRIPTION,
+        keys.TRUE_GENERAL_DESCRIPTION,
+        keys.TRUE_GENERAL_PHYSICAL,
+        keys.GT_TOTAL_MASS,
+        keys.GT_COM,
+        keys.GT_INERTIA,
+        (keys.OBS, "joint_state"),
+    ):
+        assert torch.equal(after[key][keep], before[key][keep]), key
+        assert not torch.equal(after[key][1], before[key][1]), key
+    # The nominal description (policy input) is fixed per robot and never re-sampled.
+    assert torch.equal(
+        after[keys.NOMINAL_JOINT_DESCRIPTION], before[keys.NOMINAL_JOINT_DESCRIPTION]
+    )
+
+
+def test_env_partial_reset_multi_robot_maps_rows_to_blocks() -> None:
+    """In a go2 + g1 env, resetting env row 3 re-samples g1's local row 1 and nothing else."""
+    env = _make(4, robots=("go2", "g1"))
+    env.last_td = env.reset()
+    _run(env, _actions(env, 2), env.last_td)
+    go2, g1 = env.blocks[0].backend, env.blocks[1].backend
+    go2_mass, g1_mass = go2.read_field("body_mass"), g1.read_field("body_mass")
+    before = _current(env)
+    after = _partial_reset(env, [False, False, False, True])
+    assert torch.equal(go2.read_field("body_mass"), go2_mass)
+    assert torch.equal(g1.read_field("body_mass")[0], g1_mass[0])
+    assert not torch.allclose(g1.read_field("body_mass")[1], g1_mass[1])
+    assert after[keys.STEP_COUNT].flatten().tolist() == [2, 2, 2, 0]
+    assert torch.equal(after[keys.TRUE_JOINT_PHYSICAL][:3], before[keys.TRUE_JOINT_PHYSICAL][:3])
+    assert not torch.equal(after[keys.TRUE_JOINT_PHYSICAL][3], before[keys.TRUE_JOINT_PHYSICAL][3])
+
+
+def test_env_randomization_persists_through_steps_and_other_resets() -> None:
+    """Per-row model fields and targets survive steps and the resets of other rows."""
+    env = _make(3)
+    td = env.reset()
+    sim = env.blocks[0].backend
+    # actuator_forcerange is excluded: the env rewrites it every step (torque-speed curve).
+    fields = (
+        "body_mass",
+        "body_inertia",
+        "body_pos",
+        "jnt_axis",
+        "dof_damping",
+        "actuator_gainprm",
+    )
+    ref = {f: sim.read_field(f) for f in fields}
+    target = td[keys.TRUE_JOINT_PHYSICAL].clone()
+    truth = td[keys.GT_TOTAL_MASS].clone()
+    assert not torch.allclose(ref["body_mass"][0], ref["body_mass"][1])  # really randomized
+
+    td = _run(env, _actions(env, 3), td)
+    for f in fields:
+        assert torch.equal(sim.read_field(f), ref[f]), f
+    assert torch.equal(td["next", keys.TRUE_JOINT_PHYSICAL][:, -1], target)
+
+    _partial_reset(env, [True, False, False])
+    _run(env, _actions(env, 3, seed=1), env.last_td)
+    now = _current(env)
+    for f in fields:
+        assert torch.equal(sim.read_field(f)[1:], ref[f][1:]), f
+        assert not torch.equal(sim.read_field(f)[0], ref[f][0]), f
+    assert torch.equal(now[keys.TRUE_JOINT_PHYSICAL][1:], target[1:])
+    assert torch.equal(now[keys.GT_TOTAL_MASS][1:], truth[1:])
+
+
+# ------------------------------------------------------------------------------ determinism
+def test_env_same_seed_bitwise_identical_trajectories() -> None:
+    """Same seed and actions give bitwise-identical trajectories, re-randomizing resets included."""
+    kw = {"episode_length_s": 0.1, "init_joint_noise": 0.05}
+    a, b = _make(2, seed=7, **kw), _make(2, seed=7, **kw)
+    actions = _actions(a, 12)
+    ra, rb = _run(a, actions), _run(b, actions)
+    assert ra["next", keys.TRUNCATED].any()  # episodes ended and re-sampled mid-way
+    for key, value in ra.items(include_nested=True, leaves_only=True):
+        assert torch.equal(value, rb[key]), key
+
+
+def test_env_different_seed_differs() -> None:
+    """Different seeds give different embodiments and trajectories."""
+    a, b = _make(2, seed=0), _make(2, seed=1)
+    actions = _actions(a, 5)
+    ra, rb = _run(a, actions), _run(b, actions)
+    assert not torch.equal(ra[keys.TRUE_JOINT_PHYSICAL], rb[keys.TRUE_JOINT_PHYSICAL])
+    assert not torch.equal(ra["next", keys.OBS, "joint_state"], rb["next", keys.OBS, "joint_state"])
+
+
+# --------------------------------------------------------------------------------- bad input
+def test_env_nan_actions_do_not_leak() -> None:
+    """NaN and infinite actions neither crash the env nor leak non-finite values."""
+    env = _make(2)
+    actions = torch.full((5, 2, env.max_joints), float("nan"))
+    actions[:, 1, ::2] = float("inf")
+    r = _run(env, actions)
+    for key, value in r.items(include_nested=True, leaves_only=True):
+        if value.is_floating_point() and key != keys.ACTION:
+            assert torch.isfinite(value).all(), key
+    assert not r["next", keys.TERMINATED].any()
+
+
+def test_env_exploding_state_terminates_only_that_env(
+    tmp_path: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A huge velocity terminates that env with nan_resets = 1 and finite obs; others unaffected."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
+    env, twin = _make(2, seed=3), _make(2, seed=3)
+    td, td_twin = env.reset(), twin.reset()
+    qvel = torch.zeros(env.blocks[0].backend.nv, dtype=torch.float64)
+    qvel[:] = 1e6
+    _inject(env, 0, qvel=qvel)
+    actions = _actions(env, 3)
+    r, r_twin = _run(env, actions, td), _run(twin, actions, td_twin)
+
+    first = r[:, 0]
+    assert first["next", keys.TERMINATED].flatten().tolist() == [True, False]
+    assert first["next", keys.NAN_RESETS].flatten().tolist() == [1, 0]
+    for key, value in r.items(include_nested=True, leaves_only=True):
+        if value.is_floating_point():
+            assert torch.isfinite(value).all(), key
+    # The row was re-sampled by step_and_maybe_reset and runs normally afterwards.
+    assert r["next", keys.NAN_RESETS][0, 1:].sum() == 0
+    assert r[keys.STEP_COUNT][0, 1].item() == 0
+    # Row 1 is bitwise what it would have been without the explosion in row 0.
+    for key, value in r.items(include_nested=True, leaves_only=True):
+        assert torch.equal(value[1], r_twin[key][1]), key
+
+
+# ----------------------------------------------------------------------------- episode ends
+def test_env_truncates_at_episode_length() -> None:
+    """An episode of 0.1 s truncates after 5 control steps, not terminated."""
+    env = _make(2, episode_length_s=0.1)
+    assert env.max_episode_steps == 5
+    r = _run(env, torch.zeros(6, 2, env.max_joints))
+    truncated, terminated = r["next", keys.TRUNCATED][..., 0], r["next", keys.TERMINATED][..., 0]
+    assert truncated[:, :4].sum() == 0 and truncated[:, 4].all()
+    assert not terminated.any()
+    assert torch.equal(r["next", keys.DONE][..., 0], truncated)
+    assert (r[keys.STEP_COUNT][:, 5] == 0).all()  # auto-reset started a new episode
+
+
+@pytest.mark.parametrize("how", ["low", "tilted"])
+def test_env_fallen_robot_terminates(how: str) -> None:
+    """A trunk dropped near the floor, or tilted past max_tilt, terminates that env only."""
+    env = _make(2)
+    td = env.reset()
+    qpos = env.blocks[0].backend.qpos[0].clone()
+    if how == "low":
+        qpos[2] = 0.05
+    else:
+        angle = math.pi / 2  # about the x axis, beyond max_tilt = 1.2 rad
+        qpos[3:7] = torch.tensor(
+            [math.cos(angle / 2), math.sin(angle / 2), 0.0, 0.0], dtype=qpos.dtype
+        )
+    _inject(env, 0, qpos=qpos, qvel=torch.zeros(env.blocks[0].backend.nv, dtype=torch.float64))
+    td.set(keys.ACTION, torch.zeros(2, env.max_joints))
+    out = env.step(td)
+    assert out["next", keys.TERMINATED].flatten().tolist() == [True, False]
+    assert out["next", keys.TRUNCATED].flatten().tolist() == [False, False]
+    assert out["next", keys.NAN_RESETS].sum() == 0
+
+
+# --------------------------------------------------------------------------------- actuation
+def _twin_rows_rollout(
+    param: str, factor: float, steps: int = 10
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Roll out two identical (nominal) rows with bang-bang actions, with and without scaling.
+
+    The second run scales row 1's ``param`` (an env attribute) by ``factor`` after the reset.
+
+    Returns:
+        The ``(2, T, J, Sj)`` joint states of the unchanged run and of the scaled run.
+    """
+    runs = []
+    for f in (1.0, factor):
+        env = _make(2, randomization=_NO_RANDOMIZATION)
+        td = env.reset()
+        getattr(env, param)[1] *= f
+        actions = torch.sign(_actions(env, steps, seed=5)[:, :1]).expand(steps, 2, env.max_joints)
+        r = _run(env, actions.contiguous(), td)
+        runs.append(r["next", keys.OBS, "joint_state"])
+    return runs[0], runs[1]
+
+
+def test_env_max_velocity_acts_on_dynamics() -> None:
+    """A lower max velocity changes the trajectory of an otherwise identical embodiment."""
+    same, slowed = _twin_rows_rollout("max_velocity", 0.05)
+    assert torch.equal(same[0], same[1])  # control: identical rows stay identical
+    assert torch.equal(slowed[0], same[0])
+    assert (slowed[1] - slowed[0]).abs().max() > 1e-2
+    # Slower motors: the joints never spin faster than their (now lower) no-load speed allows.
+    assert slowed[1][..., 1].abs().max() < same[1][..., 1].abs().max()
+
+
+def test_env_action_scale_acts_on_dynamics() -> None:
+    """A smaller action scale changes the trajectory of an otherwise identical embodiment."""
+    same, scaled = _twin_rows_rollout("action_scale", 0.3)
+    assert torch.equal(same[0], same[1])
+    assert (scaled[1] - scaled[0]).abs().max() > 1e-2
+    # Joint position error from nominal shrinks with the scale.
+    assert scaled[1][..., 0].abs().mean() < scaled[0][..., 0].abs().mean()
+
+
+# ------------------------------------------------------------------------ TorchRL integration
+def test_env_transformed_env_with_standard_transforms() -> None:
+    """The env works under InitTracker, StepCounter and RewardSum."""
+    env = TransformedEnv(
+        _make(2, alive_reward=1.0), Compose(InitTracker(), StepCounter(), RewardSum())
+    )
+    check_env_specs(env, seed=None)
+    r = env.rollout(5, break_when_any_done=False)
+    assert r[keys.IS_INIT][:, 0].all() and not r[keys.IS_INIT][:, 1:].any()
+    assert r["next", keys.STEP_COUNT][:, -1].flatten().tolist() == [5, 5]
+    assert torch.allclose(r["next", "episode_reward"][:, -1], torch.full((2, 1), 5.0))
+
+
+def test_env_collector_random_policy() -> None:
+    """A TorchRL Collector with a random policy yields 2 full batches."""
+    from torchrl.collectors import Collector
+
+    env = _make(2, episode_length_s=0.1)
+    collector = Collector(env, policy=None, frames_per_batch=8, total_frames=16)
+    batches = []
+    try:
+        for batch in collector:
+            batches.append(batch)
+    finally:
+        collector.shutdown()
+    assert len(batches) == 2
+    for batch in batches:
+        assert batch.numel() == 8
+        assert torch.isfinite(batch["next", keys.OBS, "joint_state"]).all()
+
+
+# ---------------------------------------------------------------------------------- factory
+def test_make_env_unknown_option_lists_valid_ones() -> None:
+    """An unknown make_env option raises TypeError naming the valid options."""
+    with pytest.raises(TypeError, match="episode_length_s"):
+        make_env(num_envs=2, episode_lenght_s=1.0)
+
+
+def test_make_env_unknown_robot_raises_key_error() -> None:
+    """An unknown robot name raises KeyError listing the known robots."""
+    with pytest.raises(KeyError, match="go2"):
+        make_env(robots=("no_such_robot",), num_envs=2)

@@ -1,0 +1,300 @@
+"""Ground truth (Pinocchio) against MuJoCo, state conversions, and descriptions.
+
+The oracle: a sample is written into a copy of the nominal ``MjModel`` (``write_model_fields`` +
+``mj_setConst``), the robot is put at its nominal pose with the trunk at the origin, and
+``mj_forward`` gives the total mass, whole-body COM, composite inertia and body frames that
+Pinocchio must reproduce.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from activeid.descriptions import (
+    GENERAL_NORMALIZER,
+    GENERAL_SLICES,
+    JOINT_DESCRIPTION_DIM,
+    JOINT_FIELDS,
+    JOINT_NORMALIZER,
+    JOINT_SLICES,
+    describe,
+)
+from activeid.randomization import EmbodimentSample, EmbodimentSampler, write_model_fields
+from activeid.robots import ROBOT_NAMES, get_robot
+from activeid.robots.model import RobotModel, load_robot_model
+
+pin = pytest.importorskip("pinocchio")
+
+from activeid.ground_truth import (  # noqa: E402
+    GroundTruth,
+    mujoco_to_pinocchio_qpos,
+    mujoco_to_pinocchio_qvel,
+    quat_to_matrix,
+)
+
+pytestmark = pytest.mark.pin
+
+NUM_SAMPLES = 8
+REL_TOL = 1e-6
+
+
+@pytest.fixture(scope="module", params=ROBOT_NAMES)
+def robot(request: pytest.FixtureRequest) -> RobotModel:
+    """The compiled nominal model of each registered robot."""
+    return load_robot_model(get_robot(request.param))
+
+
+@pytest.fixture(scope="module")
+def samples(robot: RobotModel) -> EmbodimentSample:
+    """Random embodiments of the robot."""
+    return EmbodimentSampler(robot).sample(NUM_SAMPLES, torch.Generator().manual_seed(11))
+
+
+@pytest.fixture(scope="module")
+def ground_truth(robot: RobotModel) -> GroundTruth:
+    """The robot's Pinocchio ground truth."""
+    return GroundTruth(robot)
+
+
+def _mujoco_at_nominal_pose(
+    robot: RobotModel, sample: EmbodimentSample, row: int
+) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """One embodiment applied to MuJoCo, at its nominal pose with the trunk at the origin."""
+    m = copy.copy(robot.mjmodel)
+    fields = sample.model_fields(robot)
+    write_model_fields({k: getattr(m, k) for k in fields}, {k: v[row] for k, v in fields.items()})
+    d = mujoco.MjData(m)
+    mujoco.mj_setConst(m, d)
+    d.qpos[:] = robot.nominal_qpos(0.0)
+    d.qpos[robot.qpos_adr] = sample.nominal_position[row].numpy()
+    mujoco.mj_forward(m, d)
+    return m, d
+
+
+def _crb_matrix(crb: np.ndarray) -> np.ndarray:
+    """MuJoCo's ``cinert``/``crb`` (xx, yy, zz, xy, xz, yz, ...) -> the 3x3 rotational inertia."""
+    return np.array([[crb[0], crb[3], crb[4]], [crb[3], crb[1], crb[5]], [crb[4], crb[5], crb[2]]])
+
+
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.abs(np.asarray(a) - np.asarray(b)).max() / max(np.abs(b).max(), 1e-300))
+
+
+def test_ground_truth_matches_mujoco_mass_com_inertia(
+    robot: RobotModel, samples: EmbodimentSample, ground_truth: GroundTruth
+) -> None:
+    """Pinocchio's total mass, COM and composite inertia equal MuJoCo's to 1e-6 relative.
+
+    MuJoCo's are ``body_subtreemass``, ``subtree_com`` and ``crb`` of the trunk.
+    """
+    truth = ground_truth.compute(samples)
+    trunk = int(robot.body_ids[0])
+    errors = np.zeros(3)
+    for i in range(NUM_SAMPLES):
+        m, d = _mujoco_at_nominal_pose(robot, samples, i)
+        # crb of the trunk is the whole robot's inertia about the trunk's subtree COM.
+        inertia = _crb_matrix(d.crb[trunk])
+        errors = np.maximum(
+            errors,
+            [
+                _rel(truth["total_mass"][i, 0].item(), m.body_subtreemass[trunk]),
+                _rel(truth["com"][i].numpy(), d.subtree_com[trunk]),
+                _rel(truth["inertia"][i].numpy(), inertia),
+            ],
+        )
+    assert np.all(errors < REL_TOL), f"relative errors (mass, com, inertia): {errors}"
+
+
+def test_ground_truth_body_placements_match_mujoco(
+    robot: RobotModel, samples: EmbodimentSample, ground_truth: GroundTruth
+) -> None:
+    """Every body frame of the ground truth equals MuJoCo's ``xpos``/``xmat`` at the nominal pose.
+
+    The trunk is at the origin, so the trunk frame is the world frame.
+    """
+    truth = ground_truth.compute(samples)
+    for i in range(NUM_SAMPLES):
+        _, d = _mujoco_at_nominal_pose(robot, samples, i)
+        np.testing.assert_allclose(truth["body_pos"][i].numpy(), d.xpos[robot.body_ids], atol=1e-12)
+        np.testing.assert_allclose(
+            truth["body_rot"][i].numpy(), d.xmat[robot.body_ids].reshape(-1, 3, 3), atol=1e-12
+        )
+
+
+def test_ground_truth_nominal_matches_reference_totals(
+    robot: RobotModel, ground_truth: GroundTruth
+) -> None:
+    """For the nominal robot the ground-truth total mass equals the measured one."""
+    truth = ground_truth.compute(EmbodimentSampler(robot).nominal(1))
+    assert truth["total_mass"].item() == pytest.approx(robot.spec.reference["total_mass"], rel=1e-9)
+
+
+def test_pinocchio_state_conversion_matches_mujoco_com_velocity(
+    robot: RobotModel, samples: EmbodimentSample, ground_truth: GroundTruth
+) -> None:
+    """Converted random free-base states give MuJoCo's COM position and velocity in Pinocchio.
+
+    The state has a tilted trunk and random joints and velocities; Pinocchio's ``com``/``vcom``
+    (world frame) must equal MuJoCo's ``subtree_com``/``subtree_linvel`` of the trunk, and the
+    trunk's body-frame spatial velocity must equal MuJoCo's ``cvel`` rotated into the trunk.
+    """
+    rng = np.random.default_rng(5)
+    trunk = int(robot.body_ids[0])
+    for i in range(3):
+        ground_truth.compute(samples[i : i + 1])  # leaves the Pinocchio model at embodiment i
+        m, d = _mujoco_at_nominal_pose(robot, samples, i)
+        quat = rng.normal(size=4)
+        d.qpos[0:3] = rng.normal(size=3)
+        d.qpos[3:7] = quat / np.linalg.norm(quat)
+        d.qpos[robot.qpos_adr] += rng.uniform(-0.3, 0.3, robot.num_joints)
+        d.qvel[:] = rng.normal(size=m.nv)
+        mujoco.mj_forward(m, d)
+        mujoco.mj_subtreeVel(m, d)
+        q = mujoco_to_pinocchio_qpos(d.qpos)
+        v = mujoco_to_pinocchio_qvel(d.qpos, d.qvel)
+        assert np.linalg.norm(q[3:7]) == pytest.approx(1.0)
+        data = ground_truth.model.createData()
+        com = pin.centerOfMass(ground_truth.model, data, q, v)
+        np.testing.assert_allclose(com, d.subtree_com[trunk], atol=1e-10)
+        np.testing.assert_allclose(data.vcom[0], d.subtree_linvel[trunk], atol=1e-10)
+        # The trunk's spatial velocity in its own frame is MuJoCo's cvel rotated into the body
+        # frame (cvel is (angular, linear) at the subtree COM of the world, in world axes).
+        pin.forwardKinematics(ground_truth.model, data, q, v)
+        body_vel = data.v[1]
+        rot = d.xmat[trunk].reshape(3, 3)
+        np.testing.assert_allclose(body_vel.angular, rot.T @ d.cvel[trunk, :3], atol=1e-10)
+        lin_world = d.cvel[trunk, 3:] + np.cross(
+            d.cvel[trunk, :3], d.xpos[trunk] - d.subtree_com[0]
+        )
+        np.testing.assert_allclose(body_vel.linear, rot.T @ lin_world, atol=1e-10)
+
+
+def test_quat_to_matrix_matches_mujoco() -> None:
+    """quat_to_matrix (w x y z) agrees with ``mju_quat2Mat`` for random unit quaternions."""
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        expected = np.zeros(9)
+        mujoco.mju_quat2Mat(expected, q)
+        np.testing.assert_allclose(quat_to_matrix(q), expected.reshape(3, 3), atol=1e-15)
+
+
+# --- descriptions ---------------------------------------------------------------------------------
+
+
+def _support_half_extents(m: mujoco.MjModel, d: mujoco.MjData, g: int) -> np.ndarray:
+    """Exact half extents along the world axes of primitive geom ``g`` (MuJoCo's pose)."""
+    rot, size, t = d.geom_xmat[g].reshape(3, 3), m.geom_size[g], m.geom_type[g]
+    axis = rot[:, 2]
+    if t == mujoco.mjtGeom.mjGEOM_SPHERE:
+        return np.full(3, size[0])
+    if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        return np.abs(axis) * size[1] + size[0]
+    if t == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        return np.abs(axis) * size[1] + size[0] * np.sqrt(np.clip(1 - axis**2, 0, None))
+    if t == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+        return np.sqrt((rot**2) @ size**2)
+    return np.abs(rot) @ size
+
+
+def test_describe_nominal_consistent_with_reference(
+    robot: RobotModel, ground_truth: GroundTruth
+) -> None:
+    """The nominal description matches the measured standing height, mass and gains.
+
+    The spawn height equals the reference standing height (abs 0.02 m, the same geometric
+    quantity) and the bounding box reaches down to it.
+    """
+    sample = EmbodimentSampler(robot).nominal(1)
+    desc = describe(robot, sample, ground_truth.compute(sample))
+    standing = robot.spec.reference["standing_base_height"]
+    assert desc.spawn_height.item() == pytest.approx(standing, abs=0.02)
+    assert desc.bbox_min[0, 2].item() == pytest.approx(-desc.spawn_height.item())
+    general = desc.general[0]
+    dims = general[GENERAL_SLICES["dimensions"]]
+    assert bool((dims > 0).all()) and dims[2].item() >= standing
+    assert general[GENERAL_SLICES["total_mass"]].item() == pytest.approx(
+        robot.spec.reference["total_mass"]
+    )
+    assert general[GENERAL_SLICES["kp"]].item() == robot.spec.kp
+    assert general[GENERAL_SLICES["kd"]].item() == robot.spec.kd
+    assert general[GENERAL_SLICES["trunk_mass"]].item() == robot.nominal["body_mass"][0].item()
+    assert desc.joint.shape == (1, robot.num_joints, JOINT_DESCRIPTION_DIM)
+    torch.testing.assert_close(
+        desc.joint[0, :, JOINT_SLICES["nominal_position"]][:, 0], robot.nominal["home"]
+    )
+
+
+def test_describe_matches_mujoco_geometry(
+    robot: RobotModel, samples: EmbodimentSample, ground_truth: GroundTruth
+) -> None:
+    """Random embodiments' descriptions equal MuJoCo's anchors, axes, COMs and geometric bounds.
+
+    Joint anchors, unit axes and link COMs equal ``xanchor``, ``xaxis`` and ``xipos``; spawn height
+    and dimensions equal the exact bounds of the collision geoms and joint anchors.
+    """
+    desc = describe(robot, samples, ground_truth.compute(samples))
+    colliders = robot.geom_ids[robot.geom_is_collider]
+    for i in range(NUM_SAMPLES):
+        m, d = _mujoco_at_nominal_pose(robot, samples, i)
+        joint = desc.joint[i].numpy()
+        axis = joint[:, JOINT_SLICES["axis"]]
+        np.testing.assert_allclose(np.linalg.norm(axis, axis=-1), 1.0, atol=1e-12)
+        np.testing.assert_allclose(
+            joint[:, JOINT_SLICES["position"]], d.xanchor[robot.joint_ids], atol=1e-12
+        )
+        np.testing.assert_allclose(axis, d.xaxis[robot.joint_ids], atol=1e-12)
+        link = robot.body_ids[robot.joint_body]
+        np.testing.assert_allclose(joint[:, JOINT_SLICES["com"]], d.xipos[link], atol=1e-12)
+        np.testing.assert_allclose(
+            joint[:, JOINT_SLICES["mass"]][:, 0], m.body_mass[link], rtol=1e-15
+        )
+        ext = np.stack([_support_half_extents(m, d, g) for g in colliders])
+        lo = np.vstack([d.geom_xpos[colliders] - ext, d.xanchor[robot.joint_ids]]).min(0)
+        hi = np.vstack([d.geom_xpos[colliders] + ext, d.xanchor[robot.joint_ids]]).max(0)
+        assert desc.spawn_height[i].item() == pytest.approx(
+            -(d.geom_xpos[colliders, 2] - ext[:, 2]).min(), abs=1e-12
+        )
+        np.testing.assert_allclose(
+            desc.general[i, GENERAL_SLICES["dimensions"]].numpy(), hi - lo, atol=1e-12
+        )
+        np.testing.assert_allclose(desc.bbox_min[i].numpy(), lo, atol=1e-12)
+
+
+def test_normalizer_round_trip(
+    robot: RobotModel, samples: EmbodimentSample, ground_truth: GroundTruth
+) -> None:
+    """JOINT/GENERAL normalizers invert each other on physical and on normalized values.
+
+    The log10 columns (link masses and inertias) included.
+    """
+    desc = describe(robot, samples, ground_truth.compute(samples))
+    for normalizer, physical in (
+        (JOINT_NORMALIZER, desc.joint),
+        (GENERAL_NORMALIZER, desc.general),
+    ):
+        torch.testing.assert_close(
+            normalizer.denormalize(normalizer.normalize(physical)), physical, rtol=1e-12, atol=1e-12
+        )
+        z = (
+            torch.rand(
+                physical.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64
+            )
+            * 4
+            - 2
+        )
+        torch.testing.assert_close(
+            normalizer.normalize(normalizer.denormalize(z)), z, rtol=1e-12, atol=1e-12
+        )
+    log_columns = [name for name, *_, unit in JOINT_FIELDS if unit.startswith("log10")]
+    assert log_columns == ["mass", "inertia"]
+    # Normalized values of the default randomization stay roughly within [-1, 1] (a few fields
+    # reach a little beyond by design).
+    assert JOINT_NORMALIZER.normalize(desc.joint).abs().max() < 5
+    assert GENERAL_NORMALIZER.normalize(desc.general).abs().max() < 5

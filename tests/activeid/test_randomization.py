@@ -1,0 +1,372 @@
+"""Embodiment randomization: ranges, reproducibility, application and coverage.
+
+Samples lie within the documented ranges, sampling is reproducible, applying a sample equals
+rebuilding the robot with those parameters, and every randomized parameter reaches the dynamics.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from activeid.inspect import embodiment_mjspec
+from activeid.randomization import (
+    EmbodimentSample,
+    EmbodimentSampler,
+    RandomizationCfg,
+    write_model_fields,
+)
+from activeid.robots import ROBOT_NAMES, get_robot
+from activeid.robots.builder import compile_scene
+from activeid.robots.model import RobotModel, load_robot_model
+
+NUM_SAMPLES = 512
+EPS = 1e-12
+
+
+@pytest.fixture(scope="module", params=ROBOT_NAMES)
+def robot(request: pytest.FixtureRequest) -> RobotModel:
+    """The compiled nominal model of each registered robot."""
+    return load_robot_model(get_robot(request.param))
+
+
+@pytest.fixture(scope="module")
+def samples(robot: RobotModel) -> EmbodimentSample:
+    """A batch of default-range samples of the robot."""
+    return EmbodimentSampler(robot).sample(NUM_SAMPLES, torch.Generator().manual_seed(0))
+
+
+def _apply(robot: RobotModel, sample: EmbodimentSample, row: int = 0) -> mujoco.MjModel:
+    """The nominal model with one sample written in and its constants recomputed."""
+    m = copy.copy(robot.mjmodel)
+    fields = sample.model_fields(robot)
+    write_model_fields({k: getattr(m, k) for k in fields}, {k: v[row] for k, v in fields.items()})
+    mujoco.mj_setConst(m, mujoco.MjData(m))
+    return m
+
+
+def _rollout(
+    m: mujoco.MjModel, robot: RobotModel, target: np.ndarray, height: float, steps: int
+) -> np.ndarray:
+    """``(steps, nq + nv)`` states of the robot dropped at ``height`` with joints at home.
+
+    The PD targets are ``target`` plus a small per-joint sine.
+    """
+    d = mujoco.MjData(m)
+    d.qpos[:] = robot.nominal_qpos(height)
+    phase = np.arange(robot.num_joints)
+    out = np.empty((steps, m.nq + m.nv))
+    for t in range(steps):
+        d.ctrl[:] = target + 0.2 * np.sin(0.3 * t + phase)
+        mujoco.mj_step(m, d)
+        out[t, : m.nq], out[t, m.nq :] = d.qpos, d.qvel
+    return out
+
+
+def _in(x: torch.Tensor, lo: float | torch.Tensor, hi: float | torch.Tensor) -> bool:
+    return bool(((x >= lo - EPS) & (x <= hi + EPS)).all())
+
+
+# --- ranges -----------------------------------------------------------------------------------
+
+
+def test_sample_size_and_link_scales_within_ranges(
+    robot: RobotModel, samples: EmbodimentSample
+) -> None:
+    """Size scale, link lengths, masses, COMs, geoms and gains follow their documented factors."""
+    cfg, nom, s = RandomizationCfg(), robot.nominal, samples.size_scale
+    assert _in(s, *cfg.size_scale)
+    s1, s3 = s[:, None], s[:, None] ** 3
+
+    torch.testing.assert_close(samples.body_pos[:, 0], nom["body_pos"][0].expand(NUM_SAMPLES, 3))
+    pos, npos = samples.body_pos[:, 1:], nom["body_pos"][1:] * s[:, None, None]
+    factor = (pos * npos).sum(-1) / (npos * npos).sum(-1).clamp_min(1e-300)
+    moving = npos.norm(dim=-1) > 0
+    assert _in(factor[moving], *cfg.link_length_scale)
+    torch.testing.assert_close(pos, npos * factor[..., None], rtol=1e-12, atol=1e-15)
+
+    mass = samples.body_mass / (nom["body_mass"] * s3)
+    assert _in(mass[:, 0], *cfg.trunk_mass_scale)
+    assert _in(mass[:, 1:], *cfg.link_mass_scale)
+
+    offset = (samples.body_ipos / s[:, None, None] - nom["body_ipos"]).abs()
+    assert _in(offset[:, 0], 0.0, cfg.trunk_com_offset)
+    assert _in(offset[:, 1:], 0.0, cfg.link_com_offset)
+
+    torch.testing.assert_close(samples.geom_size, nom["geom_size"] * s[:, None, None])
+    torch.testing.assert_close(samples.geom_pos, nom["geom_pos"] * s[:, None, None])
+    torch.testing.assert_close(samples.geom_rbound, nom["geom_rbound"] * s1)
+
+    assert _in(samples.kp / (nom["kp"] * s**3), *cfg.kp_scale)
+    assert _in(samples.kd / (nom["kd"] * s**3), *cfg.kd_scale)
+    assert _in(samples.action_scale / nom["action_scale"], *cfg.action_scale_scale)
+
+
+def test_sample_inertias_positive_and_physical(
+    robot: RobotModel, samples: EmbodimentSample
+) -> None:
+    """Principal inertias are positive, physical and within their scaled upper range.
+
+    The triangle inequality must hold exactly as MuJoCo's compiler checks it (no tolerance).
+    """
+    cfg, nom, s = RandomizationCfg(), robot.nominal, samples.size_scale
+    inertia = samples.body_inertia
+    assert bool((inertia > 0).all())
+    a, b, c = inertia.unbind(-1)
+    assert bool(((a + b >= c) & (a + c >= b) & (b + c >= a)).all())
+    mass_factor = samples.body_mass / (nom["body_mass"] * s[:, None] ** 3)
+    upper = nom["body_inertia"] * (s[:, None] ** 5 * mass_factor)[..., None] * cfg.inertia_scale[1]
+    assert bool((inertia <= upper * (1 + 1e-12)).all())
+
+
+def test_sample_joint_parameters_within_ranges(
+    robot: RobotModel, samples: EmbodimentSample
+) -> None:
+    """Axes, nominal positions, ranges and actuation/friction parameters lie in their ranges."""
+    cfg, nom, s = RandomizationCfg(), robot.nominal, samples.size_scale
+    axis = samples.jnt_axis
+    torch.testing.assert_close(axis.norm(dim=-1), torch.ones_like(axis[..., 0]))
+    nominal_axis = nom["jnt_axis"] / nom["jnt_axis"].norm(dim=-1, keepdim=True)
+    tilt = torch.arccos((axis * nominal_axis).sum(-1).clamp(-1, 1))
+    assert _in(tilt, 0.0, cfg.axis_tilt + 1e-7)
+
+    margin = cfg.range_margin
+    lo_nom = nom["jnt_range"][:, 0].clamp(-math.pi, math.pi)
+    hi_nom = nom["jnt_range"][:, 1].clamp(-math.pi, math.pi)
+    q = samples.nominal_position
+    assert _in(q, lo_nom + margin, hi_nom - margin)
+    home = torch.minimum(torch.maximum(nom["home"], lo_nom + margin), hi_nom - margin)
+    assert _in(q - home, -cfg.nominal_offset, cfg.nominal_offset)  # clamping is 1-Lipschitz
+
+    lo, hi = samples.jnt_range.unbind(-1)
+    assert _in(lo, -math.pi, math.pi) and _in(hi, -math.pi, math.pi)
+    assert bool((lo <= q - margin + EPS).all() and (hi >= q + margin - EPS).all())
+    assert bool((lo <= lo_nom + cfg.range_offset + EPS).all())
+    assert bool((hi >= hi_nom - cfg.range_offset - EPS).all())
+
+    tau = nom["max_torque"]
+    assert _in(samples.max_torque / (tau * s[:, None] ** 3), *cfg.max_torque_scale)
+    assert _in(samples.max_velocity / nom["max_velocity"], *cfg.max_velocity_scale)
+    assert _in(samples.damping / tau, *cfg.damping_per_torque)
+    assert _in(samples.stiction / tau, *cfg.stiction_per_torque)
+    assert _in(samples.stiffness / tau, *cfg.stiffness_per_torque)
+    assert _in(samples.rotor_inertia, *cfg.rotor_inertia)
+    assert float(samples.rotor_inertia.max()) > 0.9 * cfg.rotor_inertia[1]  # the range is used
+
+
+# --- determinism and configuration --------------------------------------------------------------
+
+
+def _fields(sample: EmbodimentSample) -> dict[str, torch.Tensor]:
+    return {f: getattr(sample, f) for f in EmbodimentSample.__annotations__}
+
+
+def test_sampler_same_seed_identical_different_seed_differs(robot: RobotModel) -> None:
+    """The same seed gives bitwise-identical samples; another seed changes every field."""
+    sampler = EmbodimentSampler(robot)
+    a = _fields(sampler.sample(16, torch.Generator().manual_seed(7)))
+    b = _fields(sampler.sample(16, torch.Generator().manual_seed(7)))
+    c = _fields(sampler.sample(16, torch.Generator().manual_seed(8)))
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+        assert not torch.equal(a[name], c[name]), name
+
+
+def test_sampler_disabled_gives_nominal(robot: RobotModel) -> None:
+    """With ``enabled=False`` every sample and its model fields are the nominal robot's."""
+    sampler = EmbodimentSampler(robot, RandomizationCfg(enabled=False))
+    sample = sampler.sample(3, torch.Generator().manual_seed(0))
+    nominal = sampler.nominal(3)
+    for name, value in _fields(sample).items():
+        assert torch.equal(value, getattr(nominal, name)), name
+    torch.testing.assert_close(sample.body_mass[1], robot.nominal["body_mass"])
+    torch.testing.assert_close(sample.nominal_position[2], robot.nominal["home"])
+    m = robot.mjmodel
+    for name, value in sample.model_fields(robot).items():
+        expected = torch.as_tensor(getattr(m, name), dtype=torch.float64)
+        if name == "qpos_spring":  # the spring reference is the nominal position by design
+            expected = expected.clone()
+            expected[robot.qpos_adr] = robot.nominal["home"]
+        torch.testing.assert_close(value[0], expected, rtol=0, atol=0, msg=name)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"link_mass_scale": (1.3, 0.7)}, {"size_scale": (1.0,)}, {"axis_tilt": -0.1}],
+    ids=["low_above_high", "not_a_pair", "negative"],
+)
+def test_randomization_cfg_bad_range_raises(kwargs: dict) -> None:
+    """A reversed or malformed range or a negative magnitude raises ValueError naming it."""
+    with pytest.raises(ValueError, match=next(iter(kwargs))):
+        RandomizationCfg(**kwargs)
+
+
+# --- applying a sample ---------------------------------------------------------------------------
+
+
+def test_model_fields_map_sample_onto_mujoco_rows(
+    robot: RobotModel, samples: EmbodimentSample
+) -> None:
+    """model_fields puts each sample field in its MuJoCo rows and keeps the other rows nominal.
+
+    PD gains go to gainprm/biasprm and torque limits to forcerange.
+    """
+    f = samples.model_fields(robot)
+    m, n = robot.mjmodel, NUM_SAMPLES
+    b, j, g = robot.body_ids, robot.joint_ids, robot.geom_ids
+    pairs = [
+        ("body_mass", b, samples.body_mass),
+        ("body_pos", b, samples.body_pos),
+        ("body_inertia", b, samples.body_inertia),
+        ("body_ipos", b, samples.body_ipos),
+        ("jnt_axis", j, samples.jnt_axis),
+        ("jnt_range", j, samples.jnt_range),
+        ("jnt_stiffness", j, samples.stiffness),
+        ("qpos_spring", robot.qpos_adr, samples.nominal_position),
+        ("dof_damping", robot.dof_adr, samples.damping),
+        ("dof_armature", robot.dof_adr, samples.rotor_inertia),
+        ("dof_frictionloss", robot.dof_adr, samples.stiction),
+        ("geom_size", g, samples.geom_size),
+        ("geom_pos", g, samples.geom_pos),
+    ]
+    for name, rows, value in pairs:
+        assert torch.equal(f[name][:, rows], value), name
+        assert f[name].shape == (n, *getattr(m, name).shape), name
+    assert torch.equal(f["actuator_gainprm"][:, :, 0], samples.kp[:, None].expand(n, m.nu))
+    assert torch.equal(f["actuator_biasprm"][:, :, 1], -samples.kp[:, None].expand(n, m.nu))
+    assert torch.equal(f["actuator_biasprm"][:, :, 2], -samples.kd[:, None].expand(n, m.nu))
+    assert torch.equal(
+        f["actuator_forcerange"], torch.stack([-samples.max_torque, samples.max_torque], -1)
+    )
+    # Rows outside the robot (world body, free joint, floor) keep their nominal values.
+    assert torch.equal(f["body_mass"][:, 0], torch.zeros(n, dtype=torch.float64))
+    floor = [k for k in range(m.ngeom) if k not in set(g.tolist())]
+    assert torch.equal(
+        f["geom_size"][:, floor], torch.as_tensor(m.geom_size[floor]).expand(n, -1, -1)
+    )
+    assert torch.equal(f["dof_damping"][:, :6], torch.as_tensor(m.dof_damping[:6]).expand(n, -1))
+
+
+def test_apply_sample_equals_mjspec_rebuild(robot: RobotModel, samples: EmbodimentSample) -> None:
+    """Writing a sample + ``mj_setConst`` equals rebuilding the scene with MjSpec from it.
+
+    Model fields agree to 1e-12 and a 50-step trajectory to 1e-9.
+    """
+    row = 1
+    applied = _apply(robot, samples, row)
+    rebuilt = compile_scene(embodiment_mjspec(robot, samples, row))
+    derived = (
+        "body_subtreemass",
+        "dof_invweight0",
+        "body_invweight0",
+        "dof_M0",
+        "actuator_acc0",
+        "qpos_spring",
+        "geom_rbound",
+        "geom_aabb",
+        "body_quat",
+        "body_iquat",
+        "geom_quat",
+    )
+    for name in (*samples.model_fields(robot), *derived):
+        np.testing.assert_allclose(
+            getattr(applied, name), getattr(rebuilt, name), rtol=1e-12, atol=1e-14, err_msg=name
+        )
+    target = samples.nominal_position[row].numpy()
+    height = robot.spec.reference["standing_base_height"] * samples.size_scale[row].item() + 0.05
+    a = _rollout(applied, robot, target, height, 50)
+    b = _rollout(rebuilt, robot, target, height, 50)
+    assert np.all(np.isfinite(a))
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
+# Fields that do not enter the MuJoCo model, with where they act instead.
+_NOT_MODEL_FIELDS = {
+    # Bookkeeping: the size scale acts through the lengths, masses and gains it scaled.
+    "size_scale",
+    # Broadphase bounds, rescaled with the geoms; they change which contacts are tested, not the
+    # contact forces.
+    "geom_rbound",
+    "geom_aabb",
+    # Used by the env (torque-speed limit through forcerange, and target = q_nom + sigma a); the
+    # env tests cover them.
+    "max_velocity",
+    "action_scale",
+}
+
+
+def _perturbations(robot: RobotModel, base: EmbodimentSample, other: EmbodimentSample) -> dict:
+    """Field -> a perturbed value for every model-affecting field of ``EmbodimentSample``."""
+    home = base.nominal_position
+    pos = base.body_pos.clone()
+    pos[:, 1:] *= 1.1  # the trunk's own offset is the free joint's business
+    return {
+        "body_pos": pos,
+        "body_mass": base.body_mass * 1.3,
+        "body_inertia": base.body_inertia * 1.5,
+        "body_ipos": base.body_ipos + 0.01,
+        "jnt_axis": other.jnt_axis,
+        "jnt_range": torch.stack([home - 0.02, home + 0.02], dim=-1),
+        "nominal_position": home + 0.2,  # acts through the spring (stiffness > 0 in ``base``)
+        "max_torque": base.max_torque * 0.2,
+        "damping": base.damping + 0.05 * base.max_torque,
+        "rotor_inertia": base.rotor_inertia + 0.01,
+        "stiction": base.stiction + 0.03 * base.max_torque,
+        "stiffness": base.stiffness + 0.1 * base.max_torque,
+        "kp": base.kp * 1.3,
+        "kd": base.kd * 1.5,
+        "geom_size": base.geom_size * 1.2,
+        "geom_pos": base.geom_pos + torch.tensor([0.0, 0.0, -0.01], dtype=torch.float64),
+    }
+
+
+def test_every_randomized_parameter_changes_dynamics(robot: RobotModel) -> None:
+    """Perturbing any one model-affecting sample field changes a short drop-and-track rollout.
+
+    So no randomized parameter is silently dropped on the way to MuJoCo.
+    """
+    sampler = EmbodimentSampler(robot)
+    base = sampler.nominal(1)
+    base.stiffness = 0.05 * base.max_torque  # so that the spring reference (nominal position) acts
+    other = sampler.sample(1, torch.Generator().manual_seed(1))
+    perturbed = _perturbations(robot, base, other)
+    assert set(perturbed) | _NOT_MODEL_FIELDS == set(EmbodimentSample.__annotations__)
+
+    target = robot.nominal["home"].numpy()
+    height = robot.spec.reference["standing_base_height"] + 0.03
+    reference = _rollout(_apply(robot, base), robot, target, height, 40)
+    for name, value in perturbed.items():
+        sample = base.clone()
+        setattr(sample, name, value)
+        traj = _rollout(_apply(robot, sample), robot, target, height, 40)
+        assert np.all(np.isfinite(traj)), name
+        assert np.abs(traj - reference).max() > 1e-6, f"{name} does not change the dynamics"
+
+
+@pytest.mark.parametrize("name", ["size_scale", "max_velocity", "action_scale"])
+def test_non_model_fields_leave_model_fields_unchanged(robot: RobotModel, name: str) -> None:
+    """Size scale, max velocity and action scale do not change the MuJoCo model fields.
+
+    The size scale is bookkeeping; the other two are applied by the env (the env tests cover them).
+    """
+    base = EmbodimentSampler(robot).nominal(1)
+    sample = base.clone()
+    setattr(sample, name, getattr(base, name) * 1.3)
+    a, b = base.model_fields(robot), sample.model_fields(robot)
+    for field in a:
+        assert torch.equal(a[field], b[field]), field
+
+
+def test_randomization_cfg_fields_documented() -> None:
+    """Every range of RandomizationCfg is a (low, high) pair or a non-negative magnitude."""
+    for f in dataclasses.fields(RandomizationCfg):
+        v = getattr(RandomizationCfg(), f.name)
+        assert isinstance(v, bool | float | tuple), f.name
+        if isinstance(v, tuple):
+            assert len(v) == 2 and v[0] <= v[1], f.name

@@ -1,0 +1,97 @@
+"""The training recipe and evaluation: smoke run, exact resume, and configuration errors."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from activeid.checkpoint import load_checkpoint, save_checkpoint
+from activeid.config import ConfigError, load_cfg
+from activeid.training import ActiveIdTrainer
+
+ROOT = Path(__file__).resolve().parents[2]
+RECIPE = ROOT / "recipes" / "ppo_active_id.py"
+EVALUATE = ROOT / "recipes" / "evaluate.py"
+CONFIG = ROOT / "recipes" / "configs" / "ppo_active_id.yaml"
+TINY = [
+    "robots=[go2,t1]", "env.num_envs=2", "collector.rollout_steps=16", "collector.total_frames=64",
+    "loss.ppo_epochs=1", "loss.num_minibatches=2", "policy.num_slots=8", "policy.core_hidden=[32]",
+    "policy.decoder_hidden=16", "identifier.num_slots=8", "identifier.encoder_hidden=32",
+    "identifier.gru_hidden=32", "identifier.decoder_hidden=16", "logger.progress_bar=false",
+    "checkpoint.every=1",
+]
+
+
+def _run(script: Path, args: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, cwd=ROOT, timeout=600)
+
+
+def test_recipe_smoke_train_resume_evaluate(tmp_path: Path) -> None:
+    """The recipe trains on CPU, checkpoints, resumes from it, and evaluate.py writes its report."""
+    args = [*TINY, f"logger.log_dir={tmp_path}", "logger.exp_name=smoke"]
+    first = _run(RECIPE, [*args, "collector.run_iterations=1"])
+    assert first.returncode == 0, first.stderr[-2000:]
+    ckpt = tmp_path / "smoke" / "checkpoint.pt"
+    assert ckpt.is_file() and (tmp_path / "smoke" / "config.yaml").is_file()
+    assert load_checkpoint(ckpt)["iteration"] == 1
+    second = _run(RECIPE, [*args, f"resume={ckpt}"])
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert "resumed from" in second.stdout
+    assert load_checkpoint(ckpt)["iteration"] == 2
+    assert any((tmp_path / "smoke" / "scalars").glob("mse_joint*.csv"))
+    out = tmp_path / "eval"
+    ev = _run(EVALUATE, [f"checkpoint={ckpt}", f"out={out}", "env.episode_length_s=0.2", "eval.num_embodiments=1",
+                         "eval.baseline_iterations=1"])
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    for name in ("table.txt", "final_errors.csv", "errors_over_time.csv", "identification_errors.png"):
+        assert (out / name).stat().st_size > 0, name
+    table = (out / "table.txt").read_text()
+    assert "rotor_inertia" in table and "total_mass" in table and "sine" in table
+
+
+def test_resume_is_exact(tmp_path: Path) -> None:
+    """N iterations straight equal N/2, checkpoint, resume into a new trainer, N/2 (bit for bit)."""
+    cfg = load_cfg(CONFIG, [*TINY, "collector.total_frames=128"])
+    straight = ActiveIdTrainer(cfg)
+    for _ in range(4):
+        straight.iteration_step()
+    first = ActiveIdTrainer(cfg)
+    for _ in range(2):
+        first.iteration_step()
+    save_checkpoint(tmp_path / "ckpt.pt", first.state_dict())
+    del first
+    torch.manual_seed(1234)  # a resumed process starts from some other global RNG state
+    resumed = ActiveIdTrainer(cfg)
+    resumed.load_state_dict(load_checkpoint(tmp_path / "ckpt.pt"))
+    for _ in range(2):
+        resumed.iteration_step()
+    assert resumed.iteration == straight.iteration == 4
+    for a, b in zip(straight.params, resumed.params, strict=True):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize(
+    ("arg", "message"),
+    [("nope=1", "nope"), ("backend=bullet", "backend"), ("robots=[spot]", "unknown robot"),
+     ("env.num_envs=abc", "num_envs")],
+)
+def test_recipe_config_errors_exit_nonzero_with_one_line(arg: str, message: str) -> None:
+    """An unknown key, a bad backend, a bad robot or a wrong type: exit 2 with a one-line message."""
+    res = _run(RECIPE, [arg])
+    assert res.returncode == 2
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and message in lines[0], res.stderr
+
+
+def test_load_cfg_merges_backend_overlay_and_cli() -> None:
+    """backend=warp merges the paper-scale overlay; CLI items override both."""
+    cfg = load_cfg(CONFIG, ["backend=warp", "loss.clip_epsilon=0.2"])
+    assert cfg.env.num_envs == 4096 and cfg.collector.rollout_steps == 128 and cfg.loss.num_minibatches == 16
+    assert cfg.loss.clip_epsilon == 0.2 and cfg.device == "cuda"
+    assert load_cfg(CONFIG, []).backend == "mujoco"
+    with pytest.raises(ConfigError):
+        load_cfg(CONFIG, ["randomization.size_scale=[1.2,0.8]"])
