@@ -34,6 +34,8 @@ class EnvSectionCfg:
     alive_reward: float = 0.0
     init_joint_noise: float = 0.0
     max_joint_velocity: float = 1000.0
+    pool_size: int = 0
+    pool_refresh: int = 0
 
 
 @dataclass

@@ -65,11 +65,11 @@ STEP_COUNT = "step_count"
 
 INFO = "info"
 NAN_RESETS = (INFO, "nan_resets")
-"""``(N, 1)`` int64: 1 where the env was reset this step because its state became non-finite or
-exploded (its observation is the fresh episode's first one)."""
+"""``(N, 1)`` int64: 1 where the env's state became non-finite or exploded this step. The env is
+then terminated (its observation is sanitized: finite, clipped) and the next reset re-samples it."""
 OVERFLOW_RESETS = (INFO, "overflow_resets")
-"""``(N, 1)`` int64: 1 where the env was reset this step because the simulator's contact or
-constraint buffers overflowed."""
+"""``(N, 1)`` int64: 1 where the simulator's contact or constraint buffers overflowed this step
+(terminated and reset like :data:`NAN_RESETS`)."""
 
 IDENTIFIER = "identifier"
 PRED_JOINT = (IDENTIFIER, "joint")

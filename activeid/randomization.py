@@ -45,6 +45,10 @@ from activeid.robots.model import RobotModel
 
 Range = tuple[float, float]
 
+#: Model constants that ``mj_setConst`` / ``mujoco_warp.set_const`` derive from the randomized
+#: fields (at ``qpos0``). Backends keep them per env; the embodiment pool precomputes them.
+DERIVED_FIELDS: tuple[str, ...] = ("body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0")
+
 
 @dataclass
 class RandomizationCfg:

@@ -223,6 +223,7 @@ class ActiveIdTrainer:
     def iteration_step(self) -> dict[str, float]:
         """One iteration: collect, r_id, GAE, update. Returns the metrics to log."""
         t0 = time.perf_counter()
+        self.base_env.refresh_pools()
         batch = self.collect(self.cfg.collector.rollout_steps)
         t_collect = time.perf_counter() - t0
         self.reward(batch)

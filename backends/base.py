@@ -91,7 +91,11 @@ class PhysicsBackend(Protocol):
         ...
 
     def write_fields(
-        self, fields: Mapping[str, torch.Tensor], env_ids: torch.Tensor | None = None, recompute: bool = True
+        self,
+        fields: Mapping[str, torch.Tensor],
+        env_ids: torch.Tensor | None = None,
+        recompute: bool = True,
+        mask: torch.Tensor | None = None,
     ) -> None:
         """Write per-env model fields, then (if ``recompute``) recompute the derived constants.
 
@@ -99,6 +103,8 @@ class PhysicsBackend(Protocol):
             fields: MuJoCo field name -> ``(k, *field_shape)`` values for the ``k`` envs in
                 ``env_ids`` (or ``(N, *field_shape)`` when ``env_ids`` is None).
             env_ids: ``(k,)`` int64 env indices, or None for all envs.
+            mask: ``(N,)`` bool, instead of ``env_ids``: ``fields`` are full-batch and only the
+                masked rows are written (without a host synchronization where the backend can).
             recompute: Run ``mj_setConst`` / ``mujoco_warp.set_const`` for the written envs
                 (needed after inertial or geometric changes; not for actuator gains or limits).
         """

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from activeid.backends.base import RANDOMIZED_FIELDS
-from activeid.randomization import write_model_fields
+from activeid.randomization import DERIVED_FIELDS, write_model_fields
 
 _BAD_STATE_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQPOS,
@@ -106,9 +106,16 @@ class MujocoCpuBackend:
                 self._qpos[i] = np.nan
 
     def write_fields(
-        self, fields: Mapping[str, torch.Tensor], env_ids: torch.Tensor | None = None, recompute: bool = True
+        self,
+        fields: Mapping[str, torch.Tensor],
+        env_ids: torch.Tensor | None = None,
+        recompute: bool = True,
+        mask: torch.Tensor | None = None,
     ) -> None:
         """Write per-env model fields into the per-env ``MjModel`` copies (see the contract)."""
+        if mask is not None:
+            env_ids = mask.nonzero().flatten().cpu()
+            fields = {name: value[env_ids.to(value.device)] for name, value in fields.items()}
         ids = range(self.num_envs) if env_ids is None else env_ids.tolist()
         # One conversion per field for the whole batch: per-env tensor->numpy calls dominate otherwise.
         batch = {name: value.detach().cpu().numpy() for name, value in fields.items()}
@@ -130,13 +137,15 @@ class MujocoCpuBackend:
         for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
             mujoco.mj_getState(m, d, state[i], spec)
         out = {"integration": torch.from_numpy(state)}
-        out.update({f"model.{name}": self.read_field(name).cpu() for name in RANDOMIZED_FIELDS})
+        out.update({f"model.{name}": self.read_field(name).cpu() for name in (*RANDOMIZED_FIELDS, *DERIVED_FIELDS)})
         return out
 
     def set_state(self, state: Mapping[str, torch.Tensor]) -> None:
         """Restore a :meth:`get_state` snapshot."""
         fields = {k.removeprefix("model."): v for k, v in state.items() if k.startswith("model.")}
-        self.write_fields(fields, recompute=True)
+        # The derived constants are part of the snapshot: restore them as they were (bit for bit)
+        # rather than recomputing them.
+        self.write_fields(fields, recompute=False)
         integration = state["integration"].cpu().numpy()
         for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
             mujoco.mj_setState(m, d, integration[i], mujoco.mjtState.mjSTATE_INTEGRATION)

@@ -49,6 +49,7 @@ import numpy as np
 import torch
 import warp as wp
 from activeid.backends.base import RANDOMIZED_FIELDS
+from activeid.randomization import DERIVED_FIELDS
 from mujoco_warp._src import types as _mjw_types
 from mujoco_warp._src import warp_util as _mjw_warp_util
 from mujoco_warp._src.io import _default_njmax
@@ -56,15 +57,10 @@ from mujoco_warp._src.io import _default_njmax
 if TYPE_CHECKING:
     from activeid.backends.base import PhysicsBackend
 
-#: Model fields written by ``mujoco_warp.set_const`` (besides ``geom_aabb``/``geom_rbound``). They
-#: must be per-world too, otherwise ``set_const`` computes them for world 0 only and every world
-#: uses world 0's constraint weights (``*_invweight0`` set the contact/limit softness).
-DERIVED_FIELDS: tuple[str, ...] = (
-    "body_subtreemass",
-    "body_invweight0",
-    "dof_invweight0",
-    "actuator_acc0",
-)
+#: Model fields written by ``mujoco_warp.set_const`` (besides ``geom_aabb``/``geom_rbound``) are
+#: :data:`activeid.randomization.DERIVED_FIELDS`. They must be per-world too, otherwise
+#: ``set_const`` computes them for world 0 only and every world uses world 0's constraint weights
+#: (``*_invweight0`` set the contact/limit softness).
 
 #: Derived fields that exist only when the model has tendons / equality constraints.
 _TENDON_DERIVED: tuple[str, ...] = ("tendon_invweight0", "tendon_length0")
@@ -496,6 +492,7 @@ class MujocoWarpBackend:
         fields: Mapping[str, torch.Tensor],
         env_ids: torch.Tensor | None = None,
         recompute: bool = True,
+        mask: torch.Tensor | None = None,
     ) -> None:
         """Write per-world model fields, then recompute the derived constants they invalidate.
 
@@ -511,6 +508,8 @@ class MujocoWarpBackend:
                 ``env_ids`` (``(N, *field_shape)`` when ``env_ids`` is None), any float dtype.
             env_ids: ``(k,)`` int64 world indices, or None for all worlds.
             recompute: Run ``set_const`` (see above).
+            mask: ``(N,)`` bool, instead of ``env_ids``: ``fields`` are full-batch and only the
+                masked worlds change (``torch.where``, no host synchronization).
 
         Raises:
             KeyError: A field is not per-world.
@@ -526,7 +525,10 @@ class MujocoWarpBackend:
                     f"field {name!r}: expected shape {expected}, got {tuple(value.shape)}"
                 )
             value = value.to(device=self.device, dtype=self.dtype)
-            if env_ids is None:
+            if mask is not None:
+                m = mask.to(self.device).view(-1, *([1] * (dst.dim() - 1)))
+                dst.copy_(torch.where(m, value, dst))
+            elif env_ids is None:
                 dst.copy_(value)
             else:
                 dst[env_ids.to(self.device)] = value

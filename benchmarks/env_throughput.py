@@ -20,7 +20,9 @@ Every results table ends with one line per row::
     summary: card=<name> backend=<b> robot=<r> envs=<N> env_steps_per_s=<x> ...
         ... raw_steps_per_s=<y> env_over_raw=<ratio>
 
-(one line in the output, wrapped here; the card name without spaces).
+(one line in the output, wrapped here; the card name without spaces), and the CPU rollout table
+with ``rollout_summary: card=... robot=... envs=... nthread=... loop_steps_per_s=...
+rollout_steps_per_s=... rollout_over_loop=...`` lines.
 
 Usage::
 
@@ -117,16 +119,18 @@ def _timed(
 def bench_env(env: LeggedEnv, steps: int, warmup: int, repeats: int) -> tuple[float, float]:
     """Env control steps per second, and episode ends per env step, of a random-action loop."""
     state = {"td": env.reset()}
-    done = [0, 0]  # episode ends, env steps
+    # Episode ends are summed on the device, so that counting them adds no host synchronization.
+    ends = torch.zeros((), dtype=torch.int64, device=env.device)
+    calls = [0]
 
     def one() -> None:
         td = env.rand_action(state["td"])
         out, state["td"] = env.step_and_maybe_reset(td)
-        done[0] += int(out["next", "done"].sum())
-        done[1] += env.num_envs
+        ends.add_(out["next", "done"].sum())
+        calls[0] += 1
 
     seconds = _timed(one, steps, warmup, env.device, repeats)
-    return env.num_envs * steps / seconds, done[0] / done[1]
+    return env.num_envs * steps / seconds, int(ends) / (env.num_envs * calls[0])
 
 
 def _random_targets(env: LeggedEnv, num: int) -> torch.Tensor:
@@ -352,6 +356,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         for robot, n, loop_sps, roll_sps in rollout_rows:
             speedup = roll_sps / loop_sps
             print(f"| {robot} | {n} | {_fmt(loop_sps)} | {_fmt(roll_sps)} | {speedup:.2f} |")
+        print()
+        for robot, n, loop_sps, roll_sps in rollout_rows:
+            print(
+                f"rollout_summary: card={card.replace(' ', '')} robot={robot} envs={n} "
+                f"nthread={args.nthread} loop_steps_per_s={loop_sps:.1f} "
+                f"rollout_steps_per_s={roll_sps:.1f} rollout_over_loop={roll_sps / loop_sps:.3f}"
+            )
 
 
 if __name__ == "__main__":

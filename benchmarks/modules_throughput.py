@@ -22,11 +22,11 @@ import time
 from collections.abc import Callable
 
 import torch
+from activeid.modules import URMA, IdentificationLoss, MaskedTanhNormal, URMACritic, make_identifier
 from tensordict import TensorDict
 
 from activeid import keys as K
 from activeid.descriptions import GENERAL_DESCRIPTION_DIM, JOINT_DESCRIPTION_DIM
-from activeid.modules import URMA, IdentificationLoss, MaskedTanhNormal, URMACritic, make_identifier
 
 
 def _sync(device: torch.device) -> None:
@@ -79,7 +79,9 @@ def _obs_tensors(td: TensorDict) -> list[torch.Tensor]:
     ]
 
 
-def bench_policy(n: int, j: int, device: torch.device, compile_: bool, args: argparse.Namespace) -> float:
+def bench_policy(
+    n: int, j: int, device: torch.device, compile_: bool, args: argparse.Namespace
+) -> float:
     """Policy forward + log-prob + backward, ms."""
     net = URMA().to(device)
     fwd = torch.compile(net) if compile_ else net
@@ -94,7 +96,9 @@ def bench_policy(n: int, j: int, device: torch.device, compile_: bool, args: arg
     return _time(step, device, args.warmup, args.iters)
 
 
-def bench_critic(n: int, j: int, device: torch.device, compile_: bool, args: argparse.Namespace) -> float:
+def bench_critic(
+    n: int, j: int, device: torch.device, compile_: bool, args: argparse.Namespace
+) -> float:
     """Critic forward + backward, ms."""
     net = URMACritic().to(device)
     fwd = torch.compile(net) if compile_ else net
@@ -122,7 +126,9 @@ def bench_identifier(
     g = torch.Generator(device="cpu").manual_seed(1)
     is_init = torch.rand(n, t, 1, generator=g) < args.reset_prob
     seq[K.IS_INIT] = is_init.to(device)
-    seq[K.IDENTIFIER_HIDDEN] = torch.zeros(n, t, identifier.num_layers, identifier.hidden_size, device=device)
+    seq[K.IDENTIFIER_HIDDEN] = torch.zeros(
+        n, t, identifier.num_layers, identifier.hidden_size, device=device
+    )
 
     def step() -> None:
         identifier.zero_grad(set_to_none=True)

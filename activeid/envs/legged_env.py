@@ -38,6 +38,7 @@ from activeid.descriptions import (
 )
 from activeid.envs.observations import general_state, joint_state, trunk_height_and_up
 from activeid.ground_truth import GroundTruth
+from activeid.pool import EmbodimentPool
 from activeid.randomization import EmbodimentSampler, RandomizationCfg
 from activeid.robots import get_robot
 from activeid.robots.builder import CONTROL_DT, SUBSTEPS
@@ -55,6 +56,11 @@ class EnvCfg:
         alive_reward: Reward per step while not terminated (0: the env gives no reward).
         init_joint_noise: Uniform noise (rad) added to the nominal joint positions at reset.
         max_joint_velocity: A state with any |qvel| above this (rad/s, m/s) counts as exploded.
+        pool_size: Embodiments pre-sampled per robot (:class:`~activeid.pool.EmbodimentPool`);
+            resets then draw from the pool on the device, with no host work or synchronization.
+            0: sample every reset's embodiment afresh (exact, CPU-bound; the default).
+        pool_refresh: Pool entries replaced by fresh samples per :meth:`LeggedEnv.refresh_pools`
+            call (the trainer calls it once per iteration).
         randomization: Embodiment randomization ranges.
     """
 
@@ -64,6 +70,8 @@ class EnvCfg:
     alive_reward: float = 0.0
     init_joint_noise: float = 0.0
     max_joint_velocity: float = 1000.0
+    pool_size: int = 0
+    pool_refresh: int = 0
     randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
 
 
@@ -76,6 +84,7 @@ class _RobotBlock:
     truth: GroundTruth
     backend: object
     rows: slice
+    pool: EmbodimentPool | None = None
 
 
 class LeggedEnv(EnvBase):
@@ -160,6 +169,7 @@ class LeggedEnv(EnvBase):
         self.nominal_max_torque = torch.ones(n, j, dtype=f32, device=dev)
         self.spawn_height = torch.ones(n, dtype=f32, device=dev)
         self.prev_action = torch.zeros(n, j, dtype=f32, device=dev)
+        self._last_qd = torch.zeros(n, j, dtype=f32, device=dev)
         self.step_count = torch.zeros(n, 1, dtype=torch.int64, device=dev)
         for b in self.blocks:
             jr = b.model.num_joints
@@ -210,7 +220,22 @@ class LeggedEnv(EnvBase):
         )
 
     def _set_seed(self, seed: int | None) -> None:
-        self.rng = torch.Generator().manual_seed(int(seed if seed is not None else 0))
+        seed = int(seed if seed is not None else 0)
+        self.rng = torch.Generator().manual_seed(seed)
+        self.device_rng = torch.Generator(device=self.device).manual_seed(seed)
+        if self.cfg.pool_size > 0:
+            for b in self.blocks:
+                b.pool = EmbodimentPool(
+                    b.model, b.sampler, b.truth, self.cfg.pool_size, self.rng, self.device, b.backend.dtype
+                )
+
+    def refresh_pools(self, count: int | None = None) -> None:
+        """Replace ``count`` (default ``cfg.pool_refresh``) entries of every robot's pool with fresh
+        samples. A no-op without pools. Call it between rollouts."""
+        count = self.cfg.pool_refresh if count is None else count
+        for b in self.blocks:
+            if b.pool is not None:
+                b.pool.refresh(count, self.rng)
 
     # ----------------------------------------------------------------------------------- reset
     def _resample(self, block: _RobotBlock, local: torch.Tensor) -> None:
@@ -262,18 +287,57 @@ class LeggedEnv(EnvBase):
         bad = torch.zeros(self.num_envs, 1, dtype=torch.int64, device=self.device)
         return self._observe(bad, bad.clone())
 
+    def _reset_from_pool(self, block: _RobotBlock, mask: torch.Tensor) -> None:
+        """Give the masked rows of ``block`` (``mask``: ``(n_r,)`` bool) pool embodiments and put
+        them at their nominal pose: full-batch gathers and ``torch.where``, no host sync."""
+        pool, rows, jr = block.pool, block.rows, block.model.num_joints
+        n_r = rows.stop - rows.start
+        e = pool.gather(torch.randint(pool.size, (n_r,), generator=self.device_rng, device=self.device))
+
+        def put(buf: torch.Tensor, value: torch.Tensor) -> None:
+            m = mask.view(-1, *([1] * (value.dim() - 1)))
+            buf.copy_(torch.where(m, value.to(buf.dtype), buf))
+
+        put(self.true_joint_phys[rows, :jr], e["joint_phys"])
+        put(self.true_general_phys[rows], e["general_phys"])
+        put(self.true_joint_norm[rows, :jr], e["joint_norm"])
+        put(self.true_general_norm[rows], e["general_norm"])
+        put(self.gt_total_mass[rows], e["total_mass"])
+        put(self.gt_com[rows], e["com"])
+        put(self.gt_inertia[rows], e["inertia"])
+        put(self.q_nominal[rows, :jr], e["q_nominal"])
+        put(self.action_scale[rows], e["action_scale"])
+        put(self.max_torque[rows, :jr], e["max_torque"])
+        put(self.max_velocity[rows, :jr], e["max_velocity"])
+        put(self.spawn_height[rows], e["spawn_height"])
+        sim = block.backend
+        sim_mask = mask.to(sim.device)
+        fields = {k.removeprefix("field."): v for k, v in e.items() if k.startswith("field.")}
+        sim.write_fields(fields, mask=sim_mask, recompute=False)
+        q_joint = e["q_nominal"]
+        if self.cfg.init_joint_noise > 0:
+            noise = (2 * torch.rand(q_joint.shape, generator=self.device_rng, device=self.device) - 1) * self.cfg.init_joint_noise
+            q_joint = torch.minimum(torch.maximum(q_joint + noise, e["jnt_range"][..., 0]), e["jnt_range"][..., 1])
+        qpos = torch.zeros(n_r, sim.nq, dtype=sim.dtype, device=sim.device)
+        qpos[:, 2] = (e["spawn_height"] + 0.005).to(sim.device, sim.dtype)
+        qpos[:, 3] = 1.0
+        qpos[:, torch.as_tensor(block.model.qpos_adr, device=sim.device)] = q_joint.to(sim.device, sim.dtype)
+        sim.reset(sim_mask, qpos, torch.zeros(n_r, sim.nv, dtype=sim.dtype, device=sim.device))
+
     def _reset_rows(self, mask: torch.Tensor) -> None:
         for b in self.blocks:
-            local = mask[b.rows].nonzero().flatten().cpu()
-            self._resample(b, local)
-        self.prev_action[mask] = 0.0
-        self.step_count[mask] = 0
+            if b.pool is not None:
+                self._reset_from_pool(b, mask[b.rows])
+            else:
+                self._resample(b, mask[b.rows].nonzero().flatten().cpu())
+        self.prev_action.masked_fill_(mask[:, None], 0.0)
+        self.step_count.masked_fill_(mask[:, None], 0)
 
     # ------------------------------------------------------------------------ state snapshots
     _STATE_BUFFERS = (
         "true_joint_phys", "true_general_phys", "true_joint_norm", "true_general_norm", "gt_total_mass",
         "gt_com", "gt_inertia", "q_nominal", "action_scale", "max_torque", "max_velocity", "spawn_height",
-        "prev_action", "step_count",
+        "prev_action", "step_count", "_last_qd",
     )
 
     def get_state(self) -> dict:
@@ -282,7 +346,9 @@ class LeggedEnv(EnvBase):
         return {
             "buffers": {name: getattr(self, name).clone().cpu() for name in self._STATE_BUFFERS},
             "rng": self.rng.get_state(),
+            "device_rng": self.device_rng.get_state(),
             "backends": [b.backend.get_state() for b in self.blocks],
+            "pools": [b.pool.state_dict() if b.pool is not None else {} for b in self.blocks],
         }
 
     def set_state(self, state: dict) -> None:
@@ -290,8 +356,11 @@ class LeggedEnv(EnvBase):
         for name, value in state["buffers"].items():
             getattr(self, name).copy_(value.to(self.device))
         self.rng.set_state(state["rng"])
-        for b, s in zip(self.blocks, state["backends"], strict=True):
+        self.device_rng.set_state(state["device_rng"])
+        for b, s, p in zip(self.blocks, state["backends"], state["pools"], strict=True):
             b.backend.set_state(s)
+            if b.pool is not None:
+                b.pool.load_state_dict(p)
 
     # ------------------------------------------------------------------------------------ step
     def _gather_state(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -317,8 +386,8 @@ class LeggedEnv(EnvBase):
         action = torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0).clamp(-1.0, 1.0)
         action = torch.where(self.joint_mask, action, torch.zeros_like(action))
         target = joint_targets(action, self.q_nominal, self.action_scale)
-        _, _, _, qd, _ = self._gather_state()
-        limits = torque_speed_limits(qd, self.max_torque, self.max_velocity)
+        # Joint velocities at the start of the step: the ones the last observation was built from.
+        limits = torque_speed_limits(self._last_qd, self.max_torque, self.max_velocity)
         for b in self.blocks:
             sim, jr = b.backend, b.model.num_joints
             sim.write_fields({"actuator_forcerange": limits[b.rows, :jr].to(sim.device, sim.dtype)}, recompute=False)
@@ -326,7 +395,8 @@ class LeggedEnv(EnvBase):
         self.prev_action = action
         self.step_count += 1
         overflow = torch.cat([b.backend.overflow.to(self.device) for b in self.blocks])
-        root, root_vel, q, qd, tau = self._gather_state()
+        gathered = self._gather_state()
+        root, root_vel, q, qd, tau = gathered
         state = torch.cat([root, root_vel, q, qd], dim=-1)
         exploded = ~torch.isfinite(state).all(-1) | (root_vel.abs().amax(-1) > self.cfg.max_joint_velocity)
         exploded = exploded | (qd.abs().amax(-1) > self.cfg.max_joint_velocity)
@@ -340,7 +410,7 @@ class LeggedEnv(EnvBase):
             )
         terminated = (fell | exploded | overflow)[:, None]
         truncated = (self.step_count >= self.max_episode_steps) & ~terminated
-        out = self._observe(exploded[:, None].long(), overflow[:, None].long())
+        out = self._observe(exploded[:, None].long(), overflow[:, None].long(), gathered)
         reward = self.cfg.alive_reward * (~terminated).float()
         out.set(keys.REWARD, reward)
         out.set(keys.TERMINATED, terminated)
@@ -348,8 +418,11 @@ class LeggedEnv(EnvBase):
         out.set(keys.DONE, terminated | truncated)
         return out
 
-    def _observe(self, nan_resets: torch.Tensor, overflow_resets: torch.Tensor) -> TensorDictBase:
-        root, root_vel, q, qd, tau = self._gather_state()
+    def _observe(
+        self, nan_resets: torch.Tensor, overflow_resets: torch.Tensor, gathered: tuple | None = None
+    ) -> TensorDictBase:
+        root, root_vel, q, qd, tau = gathered if gathered is not None else self._gather_state()
+        self._last_qd = torch.nan_to_num(qd, nan=0.0, posinf=0.0, neginf=0.0)
         js = joint_state(q, qd, tau, self.q_nominal, self.prev_action, self.nominal_max_torque)
         gs = general_state(root, root_vel)
         js = torch.where(self.joint_mask[..., None], js, torch.zeros_like(js))
@@ -361,9 +434,10 @@ class LeggedEnv(EnvBase):
                 keys.OBS: {
                     "joint_state": js,
                     "general_state": gs,
-                    "joint_mask": self.joint_mask.clone(),
-                    "joint_description": self.nominal_joint_desc.clone(),
-                    "general_description": self.nominal_general_desc.clone(),
+                    # Never modified in place, so shared rather than copied every step.
+                    "joint_mask": self.joint_mask,
+                    "joint_description": self.nominal_joint_desc,
+                    "general_description": self.nominal_general_desc,
                 },
                 keys.TARGET: {
                     "joint": self.true_joint_norm.clone(),
@@ -377,7 +451,7 @@ class LeggedEnv(EnvBase):
                     "inertia": self.gt_inertia.clone(),
                 },
                 keys.INFO: {"nan_resets": nan_resets, "overflow_resets": overflow_resets},
-                keys.ROBOT_ID: self.robot_id.clone(),
+                keys.ROBOT_ID: self.robot_id,
                 keys.STEP_COUNT: self.step_count.clone(),
             },
             batch_size=[n],

@@ -4,6 +4,10 @@
 device: cuda
 env:
   num_envs: 4096
+  # Resets draw from a device-resident pool of pre-sampled embodiments (no host work in the step);
+  # 256 entries per robot are replaced by fresh samples every iteration.
+  pool_size: 4096
+  pool_refresh: 256
 policy:
   num_slots: 64
   core_hidden: [512, 256, 128]

@@ -3,8 +3,9 @@
 Parametrized over ``_AVAILABLE_BACKENDS`` (built from the availability flags, TorchRL style):
 ``mujoco`` always, ``warp`` (marked ``warp``) when ``activeid.backends.mujoco_warp`` imports. Warp
 runs on the device of ``--warp-device`` (``tests/conftest.py``; warp's CPU device by default) with
-2 worlds. On the CPU device its kernels compile on first use: the first warp test of a session
-pays about a minute (per model / option set) unless ``~/.cache/warp`` is warm.
+2 worlds. On the CPU device its kernels compile on first use and are cached in ``~/.cache/warp``
+(or ``--warp-cache-dir``): the 7 warp tests take ~36 s with a cold cache (2-core Xeon; ~23 s of it
+the step kernels, ~3 s ``set_const``, ~2 s ``reset_data``) and ~4 s warm.
 """
 
 from __future__ import annotations

@@ -5,12 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 from activeid.modules import (
+    IdentificationLoss,
     IdentificationNet,
     make_identifier,
     make_urma_actor,
     predictions_to_physical,
 )
 from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
 from torchrl.modules import set_recurrent_mode
 
 from activeid import keys as K
@@ -124,6 +126,25 @@ def test_rollout_carries_hidden_state(env_factory, sizes):
         hidden[:, 1:][~is_init[:, 1:]],
         rollout["next", *K.IDENTIFIER_HIDDEN][:, :-1][~is_init[:, 1:]],
     )
+
+
+def test_collector_carries_hidden_across_batches(env_factory, sizes):
+    """A Collector hands the GRU state over between batches; the loss replays batch 2 exactly."""
+    net = _net(sizes)
+    actor = make_urma_actor(num_slots=8, core_hidden=(32,), core_dim=16, decoder_hidden=16)
+    env = env_factory(net.make_tensordict_primer(), episode_len=3)
+    collector = Collector(
+        env, TensorDictSequential(net, actor), frames_per_batch=16, total_frames=32
+    )
+    first, second = (batch.clone() for batch in collector)
+    collector.shutdown()
+    assert not second[K.IS_INIT][:, 0].any()
+    start = second[K.IDENTIFIER_HIDDEN][:, 0]
+    torch.testing.assert_close(start, first["next", *K.IDENTIFIER_HIDDEN][:, -1])
+    assert start.abs().sum() > 0
+    replay = IdentificationLoss(net)(second)["loss_identification"]
+    stored = IdentificationLoss(None)(second)["loss_identification"]
+    torch.testing.assert_close(replay, stored, rtol=1e-5, atol=1e-6)
 
 
 def test_predictions_to_physical_denormalizes_and_masks():

@@ -1,0 +1,148 @@
+"""A device-resident pool of pre-sampled embodiments, so that resets cost no host work.
+
+Sampling an embodiment, computing its ground truth (Pinocchio), its descriptions and its derived
+model constants (``mj_setConst``) is CPU work of a few hundred microseconds. Doing it at every
+reset forces a host synchronization and, on MuJoCo-Warp, a ``set_const`` over all worlds inside
+the step. :class:`EmbodimentPool` does that work once per entry, ahead of time, and keeps the
+results as tensors on the env's device; a reset then only gathers pool rows into the reset envs
+with ``torch.where`` (no ``.nonzero()``, no ``.item()``, no ``set_const``).
+
+Diversity is kept by :meth:`EmbodimentPool.refresh`, which replaces the oldest entries with fresh
+samples (the trainer calls it once per iteration, between rollouts). With ``size`` a few times the
+number of envs and a refresh of a few percent per iteration, every env still meets a new
+embodiment at nearly every reset, and a run sees millions of distinct embodiments.
+
+The derived constants are computed with CPU MuJoCo (float64) and written as they are; MuJoCo-Warp
+would compute the same quantities in float32 with ``set_const``.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import mujoco
+import numpy as np
+import torch
+
+from activeid.descriptions import GENERAL_NORMALIZER, JOINT_NORMALIZER, describe
+from activeid.ground_truth import GroundTruth
+from activeid.randomization import DERIVED_FIELDS, EmbodimentSample, EmbodimentSampler, write_model_fields
+from activeid.robots.model import RobotModel
+
+
+def embodiment_entries(
+    robot: RobotModel, sample: EmbodimentSample, truth: GroundTruth, scratch: mujoco.MjModel | None = None
+) -> dict[str, torch.Tensor]:
+    """Everything a reset writes for each embodiment of ``sample``: model fields (with derived
+    constants), descriptions, ground truth and actuation parameters, float64 on the CPU.
+
+    Keys: ``field.<mujoco name>`` ``(N, *shape)``; ``joint_phys``, ``joint_norm`` ``(N, J, Dj)``;
+    ``general_phys``, ``general_norm`` ``(N, Dg)``; ``total_mass (N, 1)``, ``com (N, 3)``,
+    ``inertia (N, 3, 3)``; ``q_nominal``, ``max_torque``, ``max_velocity`` ``(N, J)``;
+    ``jnt_range (N, J, 2)``; ``action_scale``, ``spawn_height`` ``(N,)``.
+    """
+    gt = truth.compute(sample)
+    desc = describe(robot, sample, gt)
+    fields = sample.model_fields(robot)
+    m = scratch if scratch is not None else copy.copy(robot.mjmodel)
+    d = mujoco.MjData(m)
+    n = sample.batch_size[0]
+    derived = {name: np.empty((n, *getattr(m, name).shape)) for name in DERIVED_FIELDS}
+    batch = {name: v.numpy() for name, v in fields.items()}
+    views = {name: getattr(m, name) for name in batch}
+    for i in range(n):
+        write_model_fields(views, {k: v[i] for k, v in batch.items()})
+        mujoco.mj_setConst(m, d)
+        for name in DERIVED_FIELDS:
+            derived[name][i] = getattr(m, name)
+    out = {f"field.{k}": v for k, v in fields.items()}
+    out.update({f"field.{k}": torch.from_numpy(v) for k, v in derived.items()})
+    out.update({
+        "joint_phys": desc.joint,
+        "joint_norm": JOINT_NORMALIZER.normalize(desc.joint),
+        "general_phys": desc.general,
+        "general_norm": GENERAL_NORMALIZER.normalize(desc.general),
+        "total_mass": gt["total_mass"],
+        "com": gt["com"],
+        "inertia": gt["inertia"],
+        "q_nominal": sample.nominal_position,
+        "max_torque": sample.max_torque,
+        "max_velocity": sample.max_velocity,
+        "jnt_range": sample.jnt_range,
+        "action_scale": sample.action_scale,
+        "spawn_height": desc.spawn_height,
+    })
+    return out
+
+
+class EmbodimentPool:
+    """Pre-sampled embodiments of one robot, held on the env's device.
+
+    Args:
+        robot: The robot's compiled nominal model.
+        sampler: Its embodiment sampler.
+        truth: Its Pinocchio ground truth.
+        size: Number of entries P.
+        generator: CPU generator for sampling (the env's).
+        device: Device of the entries.
+        field_dtype: Dtype of the model-field entries (the backend's).
+    """
+
+    def __init__(
+        self,
+        robot: RobotModel,
+        sampler: EmbodimentSampler,
+        truth: GroundTruth,
+        size: int,
+        generator: torch.Generator,
+        device: torch.device,
+        field_dtype: torch.dtype,
+    ) -> None:
+        if size < 1:
+            raise ValueError(f"pool size must be >= 1, got {size}")
+        self.robot, self.sampler, self.truth = robot, sampler, truth
+        self.size, self.device, self.field_dtype = size, device, field_dtype
+        self._scratch = copy.copy(robot.mjmodel)
+        self._next = 0
+        first = self._make(size, generator)
+        self.entries = {k: torch.empty((size, *v.shape[1:]), dtype=v.dtype, device=device) for k, v in first.items()}
+        self._store(torch.arange(size, device=device), first)
+        self.sampled = size
+
+    def _make(self, n: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        entries = embodiment_entries(self.robot, self.sampler.sample(n, generator), self.truth, self._scratch)
+        out = {}
+        for k, v in entries.items():
+            dtype = self.field_dtype if k.startswith("field.") else torch.float32
+            out[k] = v.to(device=self.device, dtype=dtype)
+        return out
+
+    def _store(self, rows: torch.Tensor, entries: dict[str, torch.Tensor]) -> None:
+        for k, v in entries.items():
+            self.entries[k][rows] = v
+
+    def refresh(self, count: int, generator: torch.Generator) -> None:
+        """Replace the ``count`` oldest entries with fresh samples (round robin)."""
+        count = min(int(count), self.size)
+        if count <= 0:
+            return
+        rows = (torch.arange(count) + self._next) % self.size
+        self._store(rows.to(self.device), self._make(count, generator))
+        self._next = int((self._next + count) % self.size)
+        self.sampled += count
+
+    def gather(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Entries ``index`` (``(n,)`` int64 on the pool's device), keyed as in
+        :func:`embodiment_entries`."""
+        return {k: v[index] for k, v in self.entries.items()}
+
+    def state_dict(self) -> dict[str, object]:
+        """The pool's contents and refresh pointer (for exact resume)."""
+        return {"entries": {k: v.cpu() for k, v in self.entries.items()}, "next": self._next, "sampled": self.sampled}
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        """Restore :meth:`state_dict`."""
+        for k, v in state["entries"].items():  # type: ignore[union-attr]
+            self.entries[k].copy_(v.to(self.device))
+        self._next = int(state["next"])  # type: ignore[arg-type]
+        self.sampled = int(state["sampled"])  # type: ignore[arg-type]

@@ -1,0 +1,110 @@
+"""The device-resident embodiment pool: consistent constants, masked resets, determinism, resume."""
+
+from __future__ import annotations
+
+import copy
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from activeid.factory import make_env
+from activeid.pool import DERIVED_FIELDS
+
+
+def _pool_env(seed: int = 0, backend: str = "mujoco", **kw: object):  # noqa: ANN202
+    return make_env(backend=backend, robots=("go2", "t1"), num_envs=4, seed=seed, pool_size=8,
+                    pool_refresh=3, init_joint_noise=0.05, **kw)
+
+
+def _run(env, steps: int, seed: int = 1) -> torch.Tensor:  # noqa: ANN001
+    gen = torch.Generator().manual_seed(seed)
+    td = env.reset()
+    out = []
+    for _ in range(steps):
+        td["action"] = torch.rand(env.action_spec.shape, generator=gen) * 2 - 1
+        td, nxt = env.step_and_maybe_reset(td)
+        out.append(td["next", "obs", "joint_state"].clone())
+        td = nxt
+    return torch.stack(out)
+
+
+def test_pool_reset_writes_consistent_derived_constants() -> None:
+    """After a pool reset, re-running mj_setConst changes no derived constant of any env."""
+    env = _pool_env()
+    env.reset()
+    for block in env.blocks:
+        for m in block.backend.models:
+            fresh = copy.copy(m)
+            mujoco.mj_setConst(fresh, mujoco.MjData(fresh))
+            for name in DERIVED_FIELDS:
+                np.testing.assert_allclose(getattr(m, name), getattr(fresh, name), rtol=1e-12, atol=1e-12)
+
+
+def test_pool_partial_reset_touches_only_masked_rows() -> None:
+    """A masked reset from the pool changes the masked row's embodiment and state only."""
+    env = _pool_env()
+    td = env.reset()
+    for _ in range(3):
+        td["action"] = torch.zeros(env.action_spec.shape)
+        td = env.step(td)["next"]
+    before_mass = [m.body_mass.copy() for m in env.blocks[0].backend.models]
+    before_target = td["target", "general"].clone()
+    before_qpos = env.blocks[0].backend.qpos
+    mask = torch.tensor([[False], [True], [False], [False]])
+    for _ in range(5):  # draws may repeat an entry; some draw must change row 1
+        out = env.reset(td.clone().set("_reset", mask))
+        if not torch.equal(out["target", "general"][1], before_target[1]):
+            break
+    assert not torch.equal(out["target", "general"][1], before_target[1])
+    torch.testing.assert_close(out["target", "general"][[0, 2, 3]], before_target[[0, 2, 3]], rtol=0, atol=0)
+    np.testing.assert_array_equal(env.blocks[0].backend.models[0].body_mass, before_mass[0])
+    assert torch.equal(env.blocks[0].backend.qpos[0], before_qpos[0])
+    assert out["step_count"][1].item() == 0
+
+
+def test_pool_runs_are_deterministic_and_seed_dependent() -> None:
+    """Same seed and actions give identical trajectories with pools; another seed differs."""
+    a, b = _run(_pool_env(0), 12), _run(_pool_env(0), 12)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, _run(_pool_env(7), 12))
+
+
+def test_pool_refresh_replaces_entries_and_state_resumes_exactly() -> None:
+    """refresh_pools replaces entries; get_state/set_state (pools included) resume bit for bit."""
+    env = _pool_env()
+    pool = env.blocks[0].pool
+    old = pool.entries["general_phys"].clone()
+    env.refresh_pools()
+    changed = (pool.entries["general_phys"] != old).any(-1)
+    assert int(changed.sum()) == 3 and pool.sampled == 8 + 3
+    td = env.reset()
+    state = env.get_state()
+    actions = [torch.rand(env.action_spec.shape) * 2 - 1 for _ in range(8)]
+
+    def roll() -> torch.Tensor:
+        t, out = td.clone(), []
+        for a in actions:
+            t["action"] = a
+            t, nxt = env.step_and_maybe_reset(t)
+            out.append(t["next", "obs", "joint_state"].clone())
+            t = nxt
+        env.refresh_pools()
+        return torch.stack(out)
+
+    first = roll()
+    env.set_state(state)
+    assert torch.equal(first, roll())
+
+
+@pytest.mark.warp
+def test_pool_on_warp_cpu_device_gives_finite_rollout() -> None:
+    """The warp backend takes pool resets through its masked field write (warp on the CPU device)."""
+    pytest.importorskip("mujoco_warp")
+    env = make_env(backend="warp", device="cpu", robots=("go2",), num_envs=2, pool_size=4)
+    td = env.rollout(5, break_when_any_done=False)
+    assert torch.isfinite(td["next", "obs", "joint_state"]).all()
+    masses = env.blocks[0].backend.read_field("body_mass")[:, 1]
+    pool_masses = env.blocks[0].pool.entries["field.body_mass"][:, 1]
+    assert all(bool((pool_masses == m).any()) for m in masses)
