@@ -307,6 +307,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         "with more threads than free cores, OpenMP barriers make each op milliseconds slow",
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--pool-size",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="embodiment pool sizes to compare (0: fresh sampling at every reset; N>0: resets draw "
+        "from a device-resident pool of N pre-sampled embodiments)",
+    )
     args = p.parse_args(argv)
 
     if args.torch_threads > 0:
@@ -322,28 +330,29 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     rows: list[Row] = []
     rollout_rows: list[tuple[str, int, float, float]] = []
-    for robot in args.robots:
-        for n in args.num_envs:
-            env = make_env(
-                backend=args.backend,
-                robots=(robot,),
-                num_envs=n,
-                device=str(device),
-                seed=args.seed,
-                episode_length_s=args.episode_length_s,
+    cases = [(r, n, p) for r in args.robots for n in args.num_envs for p in args.pool_size]
+    for robot, n, pool in cases:
+        env = make_env(
+            backend=args.backend,
+            robots=(robot,),
+            num_envs=n,
+            device=str(device),
+            seed=args.seed,
+            episode_length_s=args.episode_length_s,
+            pool_size=pool,
+        )
+        if args.profile and not rows:
+            print(f"\n### cProfile: {robot}, {n} envs, {args.steps} steps (by own time)\n")
+            print("```\n" + profile_env(env, args.steps) + "```")
+        env_sps, resets = bench_env(env, args.steps, warmup, args.repeats)
+        raw_sps = bench_raw(env, args.steps, warmup, args.repeats)
+        rows.append(Row(robot if pool == 0 else f"{robot}+pool{pool}", n, env_sps, raw_sps, resets))
+        if args.backend == "mujoco" and not args.no_rollout:
+            rollout_rows.append(
+                (robot, n, *bench_cpu_rollout(env, args.steps, args.nthread, args.repeats))
             )
-            if args.profile and not rows:
-                print(f"\n### cProfile: {robot}, {n} envs, {args.steps} steps (by own time)\n")
-                print("```\n" + profile_env(env, args.steps) + "```")
-            env_sps, resets = bench_env(env, args.steps, warmup, args.repeats)
-            raw_sps = bench_raw(env, args.steps, warmup, args.repeats)
-            rows.append(Row(robot, n, env_sps, raw_sps, resets))
-            if args.backend == "mujoco" and not args.no_rollout:
-                rollout_rows.append(
-                    (robot, n, *bench_cpu_rollout(env, args.steps, args.nthread, args.repeats))
-                )
-            print(f"  {robot} N={n}: env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s", flush=True)
-            del env
+        print(f"  {robot} N={n} pool={pool}: env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s", flush=True)
+        del env
 
     print_table(rows, card, args.backend)
     if rollout_rows:

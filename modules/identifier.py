@@ -24,7 +24,6 @@ sequence in recurrent mode from the stored start state.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -45,7 +44,7 @@ from activeid.descriptions import (
     JOINT_NORMALIZER,
 )
 
-from .urma import JointDecoder, JointEncoder, mlp
+from .urma import JointDecoder, JointEncoder, KeySet, mlp
 
 __all__ = [
     "IdentificationNet",
@@ -60,7 +59,7 @@ def _next(key: NestedKey) -> tuple[str, ...]:
 
 
 @dataclass(frozen=True)
-class IdentifierKeys:
+class IdentifierKeys(KeySet):
     """TensorDict keys read and written by :class:`IdentificationNet` (defaults: ``activeid.keys``).
 
     Attributes:
@@ -91,31 +90,6 @@ class IdentifierKeys:
     joint_latent: NestedKey = "_identifier_joint_latent"
     core: NestedKey = "_identifier_core"
 
-    @classmethod
-    def make(
-        cls, overrides: IdentifierKeys | Mapping[str, NestedKey] | None = None
-    ) -> IdentifierKeys:
-        """Build keys from defaults plus overrides.
-
-        Args:
-            overrides: An :class:`IdentifierKeys`, a mapping from field name to key, or None.
-
-        Returns:
-            The keys.
-
-        Raises:
-            ValueError: For an unknown field name (the message lists the valid ones).
-        """
-        if isinstance(overrides, IdentifierKeys):
-            return overrides
-        overrides = dict(overrides or {})
-        valid = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(overrides) - valid
-        if unknown:
-            raise ValueError(
-                f"Unknown identifier key names {sorted(unknown)}; valid: {sorted(valid)}."
-            )
-        return cls(**overrides)
 
 
 class _Encoder(nn.Module):

@@ -580,8 +580,36 @@ _DISTRIBUTIONS: dict[str, type[_MaskedJointDistribution]] = {
 }
 
 
+class KeySet:
+    """Base of the modules' frozen key dataclasses: building them from defaults plus overrides."""
+
+    @classmethod
+    def make(cls, overrides: KeySet | Mapping[str, NestedKey] | None = None) -> Any:  # noqa: ANN401
+        """Build keys from defaults plus overrides.
+
+        Args:
+            overrides: An instance, a mapping from field name to key, or None.
+
+        Returns:
+            The keys.
+
+        Raises:
+            ValueError: For an unknown field name (the message lists the valid ones).
+        """
+        if isinstance(overrides, cls):
+            return overrides
+        overrides = dict(overrides or {})
+        valid = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(overrides) - valid
+        if unknown:
+            raise ValueError(
+                f"Unknown {cls.__name__} key names {sorted(unknown)}; valid names: {sorted(valid)}."
+            )
+        return cls(**overrides)
+
+
 @dataclass(frozen=True)
-class URMAKeys:
+class URMAKeys(KeySet):
     """TensorDict keys read and written by the URMA actor and critic (defaults: ``activeid.keys``).
 
     Attributes:
@@ -610,29 +638,6 @@ class URMAKeys:
     scale: NestedKey = "scale"
     value: NestedKey = "state_value"
 
-    @classmethod
-    def make(cls, overrides: URMAKeys | Mapping[str, NestedKey] | None = None) -> URMAKeys:
-        """Build keys from defaults plus overrides.
-
-        Args:
-            overrides: A :class:`URMAKeys`, or a mapping from field name to key, or None.
-
-        Returns:
-            The keys.
-
-        Raises:
-            ValueError: For an unknown field name (the message lists the valid ones).
-        """
-        if isinstance(overrides, URMAKeys):
-            return overrides
-        overrides = dict(overrides or {})
-        valid = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(overrides) - valid
-        if unknown:
-            raise ValueError(
-                f"Unknown URMA key names {sorted(unknown)}; valid names: {sorted(valid)}."
-            )
-        return cls(**overrides)
 
     def observation_keys(self) -> list[NestedKey]:
         """The five policy inputs, in the order of :meth:`URMA.forward`."""

@@ -1,0 +1,162 @@
+"""End-to-end training throughput of the recipe, with its time split, against the physics limit.
+
+For each env count: end-to-end env steps/s of ``ActiveIdTrainer.iteration_step`` (collect -> r_id
+-> GAE -> PPO + identification epochs; un-instrumented pass), then an instrumented pass that splits
+one iteration into physics (the backends' decimated step), env glue (the rest of the env step:
+observations, terminations, resets, TorchRL plumbing), policy + identifier inference, r_id, GAE and
+the PPO/identifier update (synchronized timers), and the physics-only steps/s of the same
+randomized models (``backend.step`` alone with the same decimation, graph replay on CUDA). Prints a
+markdown table, the card's name, peak memory, and one line per configuration:
+
+    summary: card=<gpu name without spaces> envs=<N> end_to_end_steps_per_s=<x> env_over_physics=<ratio>
+
+``env_over_physics`` is the env's throughput during collection (physics + glue) over physics-only.
+
+    python benchmarks/train_throughput.py --num-envs 4096 8192 16384            # on the GPU
+    python benchmarks/train_throughput.py --backend mujoco --device cpu --num-envs 8 --iterations 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from activeid.config import load_cfg
+from activeid.training import ActiveIdTrainer
+
+CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "ppo_active_id.yaml"
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class _Timer:
+    """Accumulates synchronized wall time of wrapped calls."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.total = 0.0
+
+    def wrap(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            _sync(self.device)
+            t = time.perf_counter()
+            out = fn(*args, **kwargs)
+            _sync(self.device)
+            self.total += time.perf_counter() - t
+            return out
+
+        return timed
+
+
+def physics_only(trainer: ActiveIdTrainer, steps: int) -> float:
+    """Control steps/s of the backends alone (same models, same decimation, random targets)."""
+    from activeid.robots.builder import SUBSTEPS
+
+    env, dev = trainer.base_env, trainer.device
+    ctrls = []
+    for b in env.blocks:
+        sim, jr = b.backend, b.model.num_joints
+        q = env.q_nominal[b.rows, :jr] + env.action_scale[b.rows, None] * (2 * torch.rand(sim.num_envs, jr, device=dev) - 1)
+        ctrls.append(q.to(sim.device, sim.dtype))
+    for b, c in zip(env.blocks, ctrls, strict=True):  # warm-up (graph capture)
+        b.backend.step(c, SUBSTEPS)
+    _sync(dev)
+    t = time.perf_counter()
+    for _ in range(steps):
+        for b, c in zip(env.blocks, ctrls, strict=True):
+            b.backend.step(c, SUBSTEPS)
+    _sync(dev)
+    return env.num_envs * steps / (time.perf_counter() - t)
+
+
+def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[str, float]:
+    """Benchmark one configuration; returns the figures of one table row."""
+    cfg = load_cfg(CONFIG, cfg_args)
+    trainer = ActiveIdTrainer(cfg)
+    dev = trainer.device
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(dev)
+    trainer.iteration_step()  # warm-up: kernel compilation, graph capture, allocator
+    _sync(dev)
+    t = time.perf_counter()
+    for _ in range(iterations):
+        trainer.iteration_step()
+    _sync(dev)
+    wall = time.perf_counter() - t
+    frames = trainer.frames_per_iteration * iterations
+
+    # Instrumented iteration: wrap the pieces with synchronized timers.
+    timers = {k: _Timer(dev) for k in ("physics", "env", "inference", "reward", "gae", "update")}
+    for b in trainer.base_env.blocks:
+        b.backend.step = timers["physics"].wrap(b.backend.step)
+    trainer.env.step_and_maybe_reset = timers["env"].wrap(trainer.env.step_and_maybe_reset)
+    trainer.policy.forward = timers["inference"].wrap(trainer.policy.forward)
+    trainer.base_env.refresh_pools()
+    batch = trainer.collect(cfg.collector.rollout_steps)
+    timers["reward"].wrap(trainer.reward)(batch)
+    timers["gae"].wrap(trainer.gae)(batch.clone())
+    timers["update"].wrap(trainer.update)(batch)
+    phys = physics_only(trainer, physics_steps)
+    split = {k: v.total for k, v in timers.items()}
+    split["glue"] = split["env"] - split["physics"]
+    collect_frames = trainer.frames_per_iteration
+    env_sps = collect_frames / max(split["env"], 1e-9)
+    mem = {}
+    if dev.type == "cuda":
+        free, total = torch.cuda.mem_get_info(dev)
+        mem = {"torch_peak_gib": torch.cuda.max_memory_allocated(dev) / 2**30, "device_used_gib": (total - free) / 2**30}
+    return {
+        "envs": cfg.env.num_envs,
+        "end_to_end": frames / wall,
+        "env_sps": env_sps,
+        "physics_sps": phys,
+        **{f"t_{k}": v for k, v in split.items()},
+        **mem,
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Parse options, run the configurations, print the table and summary lines."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--backend", default="warp", choices=("mujoco", "warp"))
+    p.add_argument("--device", default=None)
+    p.add_argument("--num-envs", type=int, nargs="+", default=[4096, 8192, 16384])
+    p.add_argument("--iterations", type=int, default=2, help="timed iterations (after one warm-up)")
+    p.add_argument("--physics-steps", type=int, default=50)
+    p.add_argument("overrides", nargs="*", help="extra recipe key=value items (e.g. loss.ppo_epochs=5)")
+    args = p.parse_args(argv)
+    device = args.device or ("cuda" if args.backend == "warp" else "cpu")
+    card = torch.cuda.get_device_name(0) if device.startswith("cuda") else "cpu"
+    print(f"card: {card} | backend: {args.backend} | torch {torch.__version__}")
+    rows = []
+    for n in args.num_envs:
+        cfg_args = [f"backend={args.backend}", f"device={device}", f"env.num_envs={n}", "logger.backend=''",
+                    "logger.progress_bar=false", *args.overrides]
+        rows.append(measure(cfg_args, args.iterations, args.physics_steps))
+        r = rows[-1]
+        print(f"  envs={n}: end-to-end {r['end_to_end']:,.0f} steps/s", flush=True)
+    print("\n| envs | end-to-end steps/s | env steps/s (collect) | physics-only steps/s | env/physics | "
+          "physics s | glue s | inference s | r_id s | GAE s | update s (incl. GAE) | torch peak GiB | device used GiB |")
+    print("|" + " ---: |" * 13)
+    for r in rows:
+        print(f"| {r['envs']} | {r['end_to_end']:,.0f} | {r['env_sps']:,.0f} | {r['physics_sps']:,.0f} | "
+              f"{r['env_sps'] / r['physics_sps']:.2f} | {r['t_physics']:.2f} | {r['t_glue']:.2f} | "
+              f"{r['t_inference']:.2f} | {r['t_reward']:.2f} | {r['t_gae']:.2f} | {r['t_update']:.2f} | "
+              f"{r.get('torch_peak_gib', float('nan')):.1f} | {r.get('device_used_gib', float('nan')):.1f} |")
+    print()
+    card_id = "".join(card.split())
+    for r in rows:
+        print(f"summary: card={card_id} envs={r['envs']} end_to_end_steps_per_s={r['end_to_end']:.1f} "
+              f"env_over_physics={r['env_sps'] / r['physics_sps']:.3f}")
+
+
+if __name__ == "__main__":
+    main()
