@@ -132,8 +132,14 @@ def train_baseline(cfg: DictConfig, method: str, progress: bool = False) -> Acti
     return trainer
 
 
-def write_report(results: list[EvalResult], out: Path) -> str:
-    """Write the CSVs and the figure into ``out``; return the printed table."""
+def write_report(results: list[EvalResult], out: Path, iterations: dict[str, int] | None = None) -> str:
+    """Write the CSVs and the figure into ``out``; return the printed table.
+
+    Args:
+        results: One :class:`EvalResult` per method.
+        out: Output folder.
+        iterations: Method -> training iterations its identifier had (printed above the table).
+    """
     out.mkdir(parents=True, exist_ok=True)
     finals = {r.method: r.per_robot_final() for r in results}
     robots = results[0].robot_names
@@ -154,6 +160,9 @@ def write_report(results: list[EvalResult], out: Path) -> str:
                     for t in range(0, len(series), 10):
                         w.writerow([r.method, robot, field, t, f"{float(series[t]):.6g}"])
     lines = []
+    if iterations:
+        lines.append("identifier training iterations: " + ", ".join(f"{m} {n}" for m, n in iterations.items()))
+        lines.append("final identification error (mean absolute, physical units), held-out embodiments")
     header = f"{'robot':<9} {'parameter':<17} {'unit':<9}" + "".join(f"{m:>11}" for m in methods)
     lines.append(header)
     lines.append("-" * len(header))

@@ -38,6 +38,9 @@ def main(argv: list[str]) -> int:
         print("error: eval.seed must differ from the training seed (held-out embodiments)", file=sys.stderr)
         return 2
     methods = extra.get("methods", ",".join(METHODS)).split(",")
+    if cfg.eval.baseline_iterations <= 0:  # give the baselines' identifiers the active run's budget
+        cfg.eval.baseline_iterations = int(state["iteration"])
+    budget = {m: int(state["iteration"]) if m == "active" else cfg.eval.baseline_iterations for m in methods}
     out = Path(extra.get("out", Path(extra["checkpoint"]).parent / "eval"))
     results = []
     for method in methods:
@@ -49,7 +52,7 @@ def main(argv: list[str]) -> int:
             trainer = train_baseline(cfg, method, progress=True)
         results.append(evaluate_method(trainer, cfg, method))
         print(f"evaluated {method}")
-    table = write_report(results, out)
+    table = write_report(results, out, budget)
     print(table)
     print(f"wrote {out}/table.txt, final_errors.csv, errors_over_time.csv, identification_errors.png")
     return 0

@@ -61,5 +61,5 @@ checkpoint:
 eval:
   num_embodiments: 4
   seed: 10000
-  baseline_iterations: 10
+  baseline_iterations: 0   # 0: as many identifier iterations as the evaluated run had
   sine_frequency_hz: 1.0
