@@ -14,8 +14,11 @@ How each parameter is drawn (``U`` uniform, ``s`` the global size scale; ranges 
   COMs), masses with ``s^3``, inertias with ``s^5``, torque limits and PD gains with ``s^3``;
 * link lengths: each body's offset from its parent ``* U(0.85, 1.15)``;
 * link masses ``* U(0.7, 1.3)``, trunk mass ``* U(0.7, 1.6)``;
-* link inertias: principal moments ``* mass factor * U(0.8, 1.25)`` per axis, then repaired to
-  satisfy the triangle inequality (so they stay physical and positive definite);
+* link inertias: the principal *second moments of mass* ``S_i = (I_j + I_k - I_i) / 2`` (the
+  diagonal of the pseudo-inertia, cf. Rucker & Wensing 2022) are scaled ``* mass factor *
+  U(0.8, 1.25)`` per axis and mapped back (``I_i = S_j + S_k``), so that every sample is a
+  physical mass distribution: positive definite and inside the triangle inequality, not pushed
+  onto its boundary as scaling the moments themselves would;
 * link COM ``+ U(-0.02, 0.02) m * s`` per axis, trunk COM ``+ U(-0.04, 0.04) m * s``;
 * joint axis tilted by ``U(0, 0.1)`` rad about a random perpendicular direction;
 * nominal position ``home + U(-0.3, 0.3)`` rad, inside the range;
@@ -202,6 +205,12 @@ def _rotate(v: torch.Tensor, axis: torch.Tensor, angle: torch.Tensor) -> torch.T
     return v * c + torch.cross(axis, v, dim=-1) * s + axis * (axis * v).sum(-1, keepdim=True) * (1 - c)
 
 
+def _second_moments(inertia: torch.Tensor) -> torch.Tensor:
+    """Principal second moments of mass ``(..., 3)`` of principal inertias: ``(I_j + I_k - I_i) / 2``,
+    clamped at 0 (a nominal body on the triangle boundary may round slightly below)."""
+    return ((inertia.sum(-1, keepdim=True) - 2 * inertia) / 2).clamp_min(0.0)
+
+
 def _repair_triangle(inertia: torch.Tensor) -> torch.Tensor:
     """Clamp principal moments ``(..., 3)`` so each is at most the sum of the other two.
 
@@ -284,8 +293,9 @@ class EmbodimentSampler:
         mass_factor = u((num, nb), cfg.link_mass_scale)
         mass_factor[:, 0] = u((num,), cfg.trunk_mass_scale)
         body_mass = nom["body_mass"] * s3 * mass_factor
-        inertia = nom["body_inertia"] * (s5 * mass_factor)[..., None] * u((num, nb, 3), cfg.inertia_scale)
-        body_inertia = _repair_triangle(inertia)
+        moments = _second_moments(nom["body_inertia"]) * (s5 * mass_factor)[..., None]
+        moments = moments * u((num, nb, 3), cfg.inertia_scale)
+        body_inertia = _repair_triangle(moments.roll(1, dims=-1) + moments.roll(-1, dims=-1))
         com_half = torch.full((nb, 1), cfg.link_com_offset, dtype=torch.float64)
         com_half[0] = cfg.trunk_com_offset
         body_ipos = (nom["body_ipos"] + (2 * torch.rand((num, nb, 3), generator=g, dtype=torch.float64) - 1) * com_half) * s[:, None, None]
