@@ -30,6 +30,10 @@ class EnvSectionCfg:
     """``env``: the environment (mirrors :class:`activeid.envs.EnvCfg`)."""
 
     num_envs: int = 8
+    """The TOTAL number of envs over all processes. Under ``torchrun --nproc_per_node=P`` each
+    process runs ``num_envs / P`` of them (it must divide, and leave every process at least one env
+    per robot), so an iteration collects ``num_envs x collector.rollout_steps`` frames and
+    ``collector.total_frames`` means the same at any process count (:mod:`activeid.distributed`)."""
     episode_length_s: float = 20.0
     alive_reward: float = 0.0
     init_joint_noise: float = 0.0
@@ -80,7 +84,13 @@ class LossCfg:
     identification_coef: float = 1.0
     ppo_epochs: int = 10
     num_minibatches: int = 16
+    """Optimizer steps per epoch. Each step's minibatch is ``1/num_minibatches`` of the envs; with
+    several processes every process takes that share of its own envs and the gradients are averaged,
+    so one step sees the union (``num_envs / num_minibatches`` envs in all) at any process count.
+    Capped at the envs per process."""
     normalize_advantage: bool = True
+    """Standardize the advantage per minibatch (with several processes: with the mean and std over
+    the union of the processes' minibatches)."""
 
 
 @dataclass

@@ -17,11 +17,17 @@ Per iteration:
 4. ``ppo_epochs`` epochs over ``num_minibatches`` groups of whole env sequences: ClipPPOLoss on the
    flattened group, IdentificationLoss on the ``(n, T)`` sequences (truncated BPTT from the stored
    start state), summed ``loss_*`` entries, one backward, one Adam step with gradient clipping.
+
+Under ``torchrun`` (:mod:`activeid.distributed`) every process runs this loop on its own
+``env.num_envs / world_size`` envs and seed stream; the gradients are averaged over the processes
+after each backward (before clipping), the metrics are reduced before they are returned, and
+:meth:`~ActiveIdTrainer.state_dict` gathers every rank's env state to rank 0.
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -34,20 +40,31 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from activeid import keys
+from activeid import distributed, keys
 from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
 from activeid.envs.legged_env import EnvCfg, LeggedEnv
 from activeid.randomization import RandomizationCfg
 
 
-def make_env_from_cfg(cfg: DictConfig, seed: int | None = None, robots: Sequence[str] | None = None) -> LeggedEnv:
-    """The recipe's env: ``cfg.env`` + ``cfg.robots`` + ``cfg.randomization`` on ``cfg.backend``."""
+def make_env_from_cfg(
+    cfg: DictConfig,
+    seed: int | None = None,
+    robots: Sequence[str] | None = None,
+    num_envs: int | None = None,
+    device: str | torch.device | None = None,
+) -> LeggedEnv:
+    """The recipe's env: ``cfg.env`` + ``cfg.robots`` + ``cfg.randomization`` on ``cfg.backend``
+    (``seed``, ``robots``, ``num_envs`` and ``device`` override ``cfg``)."""
+    env_kwargs = OmegaConf.to_container(cfg.env, resolve=True)
+    if num_envs is not None:
+        env_kwargs["num_envs"] = num_envs
     env_cfg = EnvCfg(
         robots=tuple(robots if robots is not None else cfg.robots),
         randomization=RandomizationCfg(**OmegaConf.to_container(cfg.randomization, resolve=True)),
-        **OmegaConf.to_container(cfg.env, resolve=True),
+        **env_kwargs,
     )
-    return LeggedEnv(env_cfg, backend=cfg.backend, device=cfg.device, seed=cfg.seed if seed is None else seed)
+    return LeggedEnv(env_cfg, backend=cfg.backend, device=cfg.device if device is None else device,
+                     seed=cfg.seed if seed is None else seed)
 
 
 def make_networks(cfg: DictConfig) -> tuple[Any, Any, Any]:
@@ -83,7 +100,8 @@ class ActiveIdTrainer:
 
     Args:
         cfg: The validated recipe configuration (:func:`activeid.config.load_cfg`).
-        env: The env (default: built from ``cfg``).
+        env: The env (default: built from ``cfg``; under ``torchrun``, this rank's
+            ``env.num_envs / world_size`` envs seeded with :func:`~activeid.distributed.rank_seed`).
         actions: ``"policy"`` (active identification) or a passive excitation used by the
             baselines (``"hold"``, ``"random"``, ``"sine"``); passive runs train the identifier only.
     """
@@ -93,16 +111,27 @@ class ActiveIdTrainer:
 
         torch.manual_seed(cfg.seed)
         self.cfg = cfg
-        self.device = torch.device(cfg.device)
-        self.base_env = env if env is not None else make_env_from_cfg(cfg)
+        self.rank, self.world_size = distributed.rank(), distributed.world_size()
+        self.device = distributed.device(cfg.device)
+        if env is None:
+            n_local = distributed.local_num_envs(cfg.env.num_envs, len(cfg.robots))
+            seed = distributed.rank_seed(cfg.seed)
+            env = make_env_from_cfg(cfg, seed=seed, num_envs=n_local, device=self.device)
+        self.base_env = env
         self.actor, self.critic, self.identifier = (m.to(self.device) for m in make_networks(cfg))
+        # The same weights on every rank; then each rank its own action-noise and minibatch stream
+        # (rank 0 keeps the one-process stream).
+        distributed.broadcast_module(self.actor, self.critic, self.identifier)
+        if self.rank > 0:
+            torch.manual_seed(distributed.rank_seed(cfg.seed))
         self.env = TransformedEnv(self.base_env, Compose(InitTracker(), self.identifier.make_tensordict_primer()))
         self.actions = actions
         self.policy = TensorDictSequential(self.identifier, self.actor)
         self.ppo_loss = ClipPPOLoss(
             self.actor, self.critic, clip_epsilon=cfg.loss.clip_epsilon, entropy_bonus=cfg.loss.entropy_coef > 0,
             entropy_coeff=cfg.loss.entropy_coef, critic_coeff=cfg.loss.critic_coef, loss_critic_type="l2",
-            normalize_advantage=cfg.loss.normalize_advantage,
+            # Several processes: the trainer normalizes over all ranks' minibatches instead.
+            normalize_advantage=cfg.loss.normalize_advantage and self.world_size == 1,
         )
         self.gae = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.lmbda, value_network=self.critic, average_gae=False)
         self.id_loss = IdentificationLoss(self.identifier)
@@ -113,7 +142,7 @@ class ActiveIdTrainer:
         self.params = params
         self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr)
         n, t = cfg.env.num_envs, cfg.collector.rollout_steps
-        self.frames_per_iteration = n * t
+        self.frames_per_iteration = n * t  # over all ranks: env.num_envs is the total
         self.total_iterations = max(1, cfg.collector.total_frames // self.frames_per_iteration)
         self.iteration = 0
         self.frames = 0
@@ -160,8 +189,12 @@ class ActiveIdTrainer:
             return self.cfg.optim.lr
         return self.cfg.optim.lr * max(0.0, 1.0 - self.iteration / self.total_iterations)
 
-    def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """PPO + identification epochs over ``batch`` ``(N, T)``; returns mean loss diagnostics."""
+    def update(
+        self, batch: TensorDictBase, perms: Sequence[torch.Tensor] | None = None
+    ) -> dict[str, float]:
+        """PPO + identification epochs over ``batch`` ``(N, T)``; returns this rank's mean loss
+        diagnostics. ``perms``: one permutation of the ``N`` env rows per epoch (default: drawn
+        with ``torch.randperm``); minibatch ``k`` is chunk ``k`` of it, on every rank."""
         cfg = self.cfg
         for group in self.optimizer.param_groups:
             group["lr"] = self._lr()
@@ -172,18 +205,26 @@ class ActiveIdTrainer:
         groups = min(cfg.loss.num_minibatches, n)
         sums: dict[str, float] = {}
         count = 0
-        for _ in range(cfg.loss.ppo_epochs):
-            perm = torch.randperm(n, device=self.device)
+        for epoch in range(cfg.loss.ppo_epochs):
+            if perms is None:
+                perm = torch.randperm(n, device=self.device)
+            else:
+                perm = perms[epoch].to(self.device)
             for idx in perm.chunk(groups):
                 sub = batch[idx]
                 losses = self.id_loss(sub)
                 total = cfg.loss.identification_coef * losses["loss_identification"]
                 if self.actions == "policy":
-                    ppo = self.ppo_loss(sub.reshape(-1))
+                    flat = sub.reshape(-1)
+                    if cfg.loss.normalize_advantage and self.world_size > 1:
+                        adv = self.ppo_loss.tensor_keys.advantage
+                        flat.set(adv, distributed.standardize(flat.get(adv)))
+                    ppo = self.ppo_loss(flat)
                     total = total + sum(v for k, v in ppo.items() if k.startswith("loss_"))
                     losses.update(ppo.select(*[k for k in ppo.keys() if k.startswith("loss_") or k in ("kl_approx", "clip_fraction", "entropy", "explained_variance")]))
                 self.optimizer.zero_grad(set_to_none=True)
                 total.backward()
+                distributed.all_reduce_grads(self.params)  # mean over ranks (no-op in one process)
                 grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.optim.max_grad_norm)
                 self.optimizer.step()
                 for k, v in losses.items():
@@ -246,11 +287,17 @@ class ActiveIdTrainer:
             "frames": float(self.frames),
         })
         metrics.update(self.robot_errors(batch))
-        return metrics
+        return distributed.reduce_metrics(metrics)  # mean over ranks, counts summed
 
     # ---------------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict[str, Any]:
-        """Everything a resumed run needs to continue exactly (plain tensors and values)."""
+        """Everything a resumed run needs to continue exactly (plain tensors and values).
+
+        The networks, optimizer, iteration and frames are the same on every rank; the per-rank
+        part (env state, rollout carry, RNG states) is a list by rank under ``"ranks"``, beside
+        ``"world_size"``. Under ``torchrun`` this is collective (every rank must call it) and only
+        rank 0's return value holds ``"ranks"`` (``None`` elsewhere): rank 0 writes the file.
+        """
         return {
             "config": OmegaConf.to_container(self.cfg, resolve=True),
             "actions": self.actions,
@@ -260,14 +307,27 @@ class ActiveIdTrainer:
             "critic": self.critic.state_dict(),
             "identifier": self.identifier.state_dict(),
             "optimizer": self.optimizer.state_dict(),
+            "world_size": self.world_size,
+            "ranks": distributed.gather_to_main(self._rank_state()),
+        }
+
+    def _rank_state(self) -> dict[str, Any]:
+        cuda = self.device.type == "cuda"
+        return {
             "torch_rng": torch.get_rng_state(),
-            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            "cuda_rng": [torch.cuda.get_rng_state(self.device)] if cuda else [],
             "env": self.base_env.get_state(),
             "carry": _flat(self.carry),
         }
 
     def load_state_dict(self, state: dict[str, Any], networks_only: bool = False) -> None:
-        """Restore :meth:`state_dict` (``networks_only``: weights only, for evaluation)."""
+        """Restore :meth:`state_dict` (``networks_only``: weights only, for evaluation).
+
+        On every rank: networks, optimizer, iteration and frames. The rank's env state, carry and
+        RNG states only when the checkpoint was written by as many processes as now run; on another
+        world size the envs start fresh (seeded from ``seed + iteration`` and the rank), with a
+        warning, and the run goes on from the restored networks.
+        """
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.identifier.load_state_dict(state["identifier"])
@@ -275,8 +335,29 @@ class ActiveIdTrainer:
             return
         self.optimizer.load_state_dict(state["optimizer"])
         self.iteration, self.frames = int(state["iteration"]), int(state["frames"])
-        torch.set_rng_state(state["torch_rng"])
-        if state["cuda_rng"] and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(state["cuda_rng"])
-        self.base_env.set_state(state["env"])
-        self.carry = _unflat(state["carry"], self.carry.batch_size, self.device)
+        # Checkpoints from before multi-process training hold one rank's part at the top level.
+        legacy = ("torch_rng", "cuda_rng", "env", "carry")
+        ranks = state.get("ranks") or [{k: state[k] for k in legacy}]
+        saved_world = int(state.get("world_size", 1))
+        if saved_world != self.world_size or len(ranks) != self.world_size:
+            if distributed.is_main():
+                warnings.warn(
+                    f"checkpoint written by {saved_world} process(es), resumed on "
+                    f"{self.world_size}: networks, optimizer, iteration and frames restored; envs, "
+                    "rollout carry and RNG streams start fresh",
+                    stacklevel=2,
+                )
+            seed = distributed.rank_seed(self.cfg.seed + self.iteration)
+            torch.manual_seed(seed)
+            self.env.set_seed(seed)
+            self.carry = self.env.reset()
+            return
+        mine = ranks[self.rank]
+        torch.set_rng_state(mine["torch_rng"])
+        if mine["cuda_rng"] and self.device.type == "cuda":
+            # One state per device; a legacy one-process checkpoint stored every visible device's.
+            cuda_rng = mine["cuda_rng"]
+            one = cuda_rng[0] if len(cuda_rng) == 1 else cuda_rng[self.device.index or 0]
+            torch.cuda.set_rng_state(one, self.device)
+        self.base_env.set_state(mine["env"])
+        self.carry = _unflat(mine["carry"], self.carry.batch_size, self.device)
