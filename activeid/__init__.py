@@ -13,7 +13,8 @@ __version__ = "0.1.0"
 
 
 def make_env(*args: Any, **kwargs: Any) -> Any:
-    """Build a :class:`activeid.envs.LeggedEnv` in one line (see :func:`activeid.factory.make_env`)."""
+    """Build a :class:`activeid.envs.LeggedEnv` in one line (see
+    :func:`activeid.factory.make_env`)."""
     from activeid.factory import make_env as _make_env
 
     return _make_env(*args, **kwargs)

@@ -19,13 +19,17 @@ from __future__ import annotations
 import torch
 
 
-def joint_targets(action: torch.Tensor, nominal: torch.Tensor, action_scale: torch.Tensor) -> torch.Tensor:
+def joint_targets(
+    action: torch.Tensor, nominal: torch.Tensor, action_scale: torch.Tensor
+) -> torch.Tensor:
     """PD targets ``(N, J)`` from actions ``(N, J)`` in [-1, 1], nominal positions ``(N, J)`` and
     per-env action scales ``(N,)`` (rad)."""
     return nominal + action_scale[:, None] * action
 
 
-def torque_speed_limits(qvel: torch.Tensor, max_torque: torch.Tensor, max_velocity: torch.Tensor) -> torch.Tensor:
+def torque_speed_limits(
+    qvel: torch.Tensor, max_torque: torch.Tensor, max_velocity: torch.Tensor
+) -> torch.Tensor:
     """Per-joint ``(N, J, 2)`` torque bounds ``[low, high]`` (N m) of a linear torque-speed curve.
 
     Args:

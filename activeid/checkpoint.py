@@ -60,7 +60,10 @@ class StopRequest:
         if self.requested:  # a second signal: stop now
             raise KeyboardInterrupt
         self.requested = True
-        print(f"\nreceived {signal.Signals(signum).name}: finishing this iteration, writing a checkpoint")
+        print(
+            f"\nreceived {signal.Signals(signum).name}: "
+            "finishing this iteration, writing a checkpoint"
+        )
 
     def __enter__(self) -> StopRequest:
         for sig in (signal.SIGINT, signal.SIGTERM):

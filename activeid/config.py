@@ -176,16 +176,26 @@ def validate(cfg: DictConfig) -> None:
     from activeid.robots import ROBOT_NAMES
 
     if cfg.backend not in BACKENDS:
-        raise ConfigError(f"backend={cfg.backend!r} is not valid; choose one of: {', '.join(BACKENDS)}")
+        raise ConfigError(
+            f"backend={cfg.backend!r} is not valid; choose one of: {', '.join(BACKENDS)}"
+        )
     if not cfg.robots:
         raise ConfigError("robots must name at least one robot")
     for r in cfg.robots:
         if r not in ROBOT_NAMES and not str(r).endswith(".xml"):
-            raise ConfigError(f"unknown robot {r!r}; known robots: {', '.join(ROBOT_NAMES)} (or an MJCF .xml path)")
+            raise ConfigError(
+                f"unknown robot {r!r}; known robots: {', '.join(ROBOT_NAMES)} "
+                "(or an MJCF .xml path)"
+            )
     if cfg.env.num_envs < len(cfg.robots):
-        raise ConfigError(f"env.num_envs={cfg.env.num_envs} must be at least the number of robots ({len(cfg.robots)})")
+        raise ConfigError(
+            f"env.num_envs={cfg.env.num_envs} must be at least the number of robots "
+            f"({len(cfg.robots)})"
+        )
     if cfg.env.num_envs % cfg.loss.num_minibatches and cfg.loss.num_minibatches > cfg.env.num_envs:
-        raise ConfigError("loss.num_minibatches must not exceed env.num_envs (minibatches are groups of envs)")
+        raise ConfigError(
+            "loss.num_minibatches must not exceed env.num_envs (minibatches are groups of envs)"
+        )
     positive = {
         "collector.rollout_steps": cfg.collector.rollout_steps,
         "collector.total_frames": cfg.collector.total_frames,
@@ -199,7 +209,9 @@ def validate(cfg: DictConfig) -> None:
         if value <= 0:
             raise ConfigError(f"{name}={value} must be > 0")
     if cfg.logger.backend not in ("csv", "tensorboard", ""):
-        raise ConfigError(f"logger.backend={cfg.logger.backend!r}; choose csv, tensorboard or '' (none)")
+        raise ConfigError(
+            f"logger.backend={cfg.logger.backend!r}; choose csv, tensorboard or '' (none)"
+        )
     try:
         RandomizationCfg(**OmegaConf.to_container(cfg.randomization, resolve=True))
     except ValueError as err:

@@ -83,7 +83,9 @@ def _affine(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     offset = torch.cat([torch.full((w,), o, dtype=torch.float64) for _, w, o, _, _ in fields])
     scale = torch.cat([torch.full((w,), s, dtype=torch.float64) for _, w, _, s, _ in fields])
-    log = torch.cat([torch.full((w,), u.startswith("log10"), dtype=torch.bool) for _, w, _, _, u in fields])
+    log = torch.cat(
+        [torch.full((w,), u.startswith("log10"), dtype=torch.bool) for _, w, _, _, u in fields]
+    )
     return offset, scale, log
 
 
@@ -148,11 +150,14 @@ def _geom_world_half_extents(
 
 def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
     w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return torch.stack(
+        [
+            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 @dataclass(frozen=True)
@@ -195,24 +200,48 @@ def describe(robot: "RobotModel", sample: "EmbodimentSample", truth: "TensorDict
     com = pos_j + torch.einsum("njab,njb->nja", rot_j, sample.body_ipos[:, jb])
     n, nj = anchor.shape[:2]
     children = torch.as_tensor(robot.num_children, dtype=torch.float64).expand(n, nj)
-    joint = torch.cat([
-        anchor, axis, sample.body_mass[:, jb, None], com, sample.body_inertia[:, jb],
-        children[..., None], sample.nominal_position[..., None], sample.max_torque[..., None],
-        sample.max_velocity[..., None], sample.damping[..., None], sample.rotor_inertia[..., None],
-        sample.stiction[..., None], sample.stiffness[..., None], sample.jnt_range,
-    ], dim=-1)
+    joint = torch.cat(
+        [
+            anchor,
+            axis,
+            sample.body_mass[:, jb, None],
+            com,
+            sample.body_inertia[:, jb],
+            children[..., None],
+            sample.nominal_position[..., None],
+            sample.max_torque[..., None],
+            sample.max_velocity[..., None],
+            sample.damping[..., None],
+            sample.rotor_inertia[..., None],
+            sample.stiction[..., None],
+            sample.stiffness[..., None],
+            sample.jnt_range,
+        ],
+        dim=-1,
+    )
 
     collider = torch.as_tensor(robot.geom_is_collider)
     gb = torch.as_tensor(robot.geom_body)[collider]
     g_rot = body_rot[:, gb] @ _quat_to_matrix(robot.nominal["geom_quat"][collider])
-    g_pos = body_pos[:, gb] + torch.einsum("ngab,ngb->nga", body_rot[:, gb], sample.geom_pos[:, collider])
+    g_pos = body_pos[:, gb] + torch.einsum(
+        "ngab,ngb->nga", body_rot[:, gb], sample.geom_pos[:, collider]
+    )
     geom_type = robot.nominal["geom_type"][collider]
     world_ext = _geom_world_half_extents(geom_type, sample.geom_size[:, collider], g_rot)
     lo = torch.cat([(g_pos - world_ext), anchor], dim=1).amin(dim=1)
     hi = torch.cat([(g_pos + world_ext), anchor], dim=1).amax(dim=1)
-    general = torch.cat([
-        sample.kp[:, None], sample.kd[:, None], sample.action_scale[:, None], truth["total_mass"],
-        hi - lo, sample.body_mass[:, :1], sample.body_inertia[:, 0], sample.body_ipos[:, 0],
-    ], dim=-1)
+    general = torch.cat(
+        [
+            sample.kp[:, None],
+            sample.kd[:, None],
+            sample.action_scale[:, None],
+            truth["total_mass"],
+            hi - lo,
+            sample.body_mass[:, :1],
+            sample.body_inertia[:, 0],
+            sample.body_ipos[:, 0],
+        ],
+        dim=-1,
+    )
     spawn = -(g_pos[..., 2] - world_ext[..., 2]).amin(dim=1)
     return Descriptions(joint=joint, general=general, spawn_height=spawn, bbox_min=lo)

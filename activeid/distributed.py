@@ -204,7 +204,7 @@ def all_reduce_grads(params: Iterable[torch.Tensor]) -> None:
         flat.div_(world)
         offset = 0
         for g in grads:
-            g.copy_(flat[offset:offset + g.numel()].view_as(g))
+            g.copy_(flat[offset : offset + g.numel()].view_as(g))
             offset += g.numel()
 
 
@@ -231,8 +231,13 @@ def standardize(x: torch.Tensor, eps: float = torch.finfo(torch.float).resolutio
     if not is_distributed():
         return (x - x.mean()) / x.std().clamp_min(eps)
     xd = x.detach().double()
-    stats = torch.stack([torch.tensor(float(x.numel()), dtype=torch.float64, device=x.device),
-                         xd.sum(), xd.square().sum()])
+    stats = torch.stack(
+        [
+            torch.tensor(float(x.numel()), dtype=torch.float64, device=x.device),
+            xd.sum(),
+            xd.square().sum(),
+        ]
+    )
     dist.all_reduce(stats, op=dist.ReduceOp.SUM)
     n, total, squares = stats.unbind()
     mean = total / n

@@ -32,7 +32,15 @@ from activeid import keys
 from activeid.descriptions import GENERAL_SLICES, GENERAL_UNITS, JOINT_SLICES, JOINT_UNITS
 from activeid.training import ActiveIdTrainer, make_env_from_cfg
 
-PAPER_JOINT = ("rotor_inertia", "range", "nominal_position", "max_torque", "max_velocity", "damping", "stiction")
+PAPER_JOINT = (
+    "rotor_inertia",
+    "range",
+    "nominal_position",
+    "max_torque",
+    "max_velocity",
+    "damping",
+    "stiction",
+)
 PAPER_GENERAL = ("total_mass", "dimensions", "trunk_com")
 METHODS = ("active", "hold", "random", "sine")
 
@@ -75,7 +83,9 @@ class EvalResult:
         for r, name in enumerate(self.robot_names):
             sel = self.robot_id == r
             v = self.valid[sel].float()
-            out[name] = {k: (e[sel] * v).sum(0) / v.sum(0).clamp_min(1) for k, e in self.errors.items()}
+            out[name] = {
+                k: (e[sel] * v).sum(0) / v.sum(0).clamp_min(1) for k, e in self.errors.items()
+            }
         return out
 
 
@@ -86,25 +96,33 @@ def evaluate_method(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> E
 
     robots = list(cfg.robots)
     eval_cfg = cfg.copy()
-    env = make_env_from_cfg(_with_envs(cfg, cfg.eval.num_embodiments * len(robots)), seed=cfg.eval.seed)
+    env = make_env_from_cfg(
+        _with_envs(cfg, cfg.eval.num_embodiments * len(robots)), seed=cfg.eval.seed
+    )
     held_out = ActiveIdTrainer.__new__(ActiveIdTrainer)
     held_out.__dict__.update(trainer.__dict__)
     del eval_cfg
     from torchrl.envs import Compose, InitTracker, TransformedEnv
 
     held_out.base_env = env
-    held_out.env = TransformedEnv(env, Compose(InitTracker(), trainer.identifier.make_tensordict_primer()))
+    held_out.env = TransformedEnv(
+        env, Compose(InitTracker(), trainer.identifier.make_tensordict_primer())
+    )
     held_out.carry = held_out.env.reset()
     held_out.actions = "policy" if method == "active" else method
     steps = env.max_episode_steps
     with set_exploration_type(ExplorationType.RANDOM):
         traj = held_out.collect(steps)
-    pj, pg = predictions_to_physical(traj.get(keys.PRED_JOINT), traj.get(keys.PRED_GENERAL), traj.get(keys.JOINT_MASK))
+    pj, pg = predictions_to_physical(
+        traj.get(keys.PRED_JOINT), traj.get(keys.PRED_GENERAL), traj.get(keys.JOINT_MASK)
+    )
     tj, tg = traj.get(keys.TRUE_JOINT_PHYSICAL), traj.get(keys.TRUE_GENERAL_PHYSICAL)
     mask = traj.get(keys.JOINT_MASK)[..., None].float()
     errors = {}
     for field, sl in JOINT_SLICES.items():
-        e = ((pj[..., sl] - tj[..., sl]).abs() * mask).sum((-1, -2)) / (mask.sum((-1, -2)) * (sl.stop - sl.start)).clamp_min(1)
+        e = ((pj[..., sl] - tj[..., sl]).abs() * mask).sum((-1, -2)) / (
+            mask.sum((-1, -2)) * (sl.stop - sl.start)
+        ).clamp_min(1)
         errors[field] = e.cpu()
     for field, sl in GENERAL_SLICES.items():
         errors[field] = (pg[..., sl] - tg[..., sl]).abs().mean(-1).cpu()
@@ -128,11 +146,16 @@ def train_baseline(cfg: DictConfig, method: str, progress: bool = False) -> Acti
     for _ in range(cfg.eval.baseline_iterations):
         metrics = trainer.iteration_step()
         if progress:
-            print(f"  {method} iteration {trainer.iteration}: mse_joint={metrics['mse_joint']:.4f} mse_general={metrics['mse_general']:.4f}")
+            print(
+                f"  {method} iteration {trainer.iteration}: "
+                f"mse_joint={metrics['mse_joint']:.4f} mse_general={metrics['mse_general']:.4f}"
+            )
     return trainer
 
 
-def write_report(results: list[EvalResult], out: Path, iterations: dict[str, int] | None = None) -> str:
+def write_report(
+    results: list[EvalResult], out: Path, iterations: dict[str, int] | None = None
+) -> str:
     """Write the CSVs and the figure into ``out``; return the printed table.
 
     Args:
@@ -150,7 +173,9 @@ def write_report(results: list[EvalResult], out: Path, iterations: dict[str, int
         for robot in robots:
             for field in (*JOINT_SLICES, *GENERAL_SLICES):
                 unit = JOINT_UNITS.get(field) or GENERAL_UNITS.get(field)
-                w.writerow([robot, field, unit, *(f"{finals[m][robot][field]:.6g}" for m in methods)])
+                w.writerow(
+                    [robot, field, unit, *(f"{finals[m][robot][field]:.6g}" for m in methods)]
+                )
     with open(out / "errors_over_time.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["method", "robot", "field", "step", "error"])
@@ -161,15 +186,23 @@ def write_report(results: list[EvalResult], out: Path, iterations: dict[str, int
                         w.writerow([r.method, robot, field, t, f"{float(series[t]):.6g}"])
     lines = []
     if iterations:
-        lines.append("identifier training iterations: " + ", ".join(f"{m} {n}" for m, n in iterations.items()))
-        lines.append("final identification error (mean absolute, physical units), held-out embodiments")
+        lines.append(
+            "identifier training iterations: "
+            + ", ".join(f"{m} {n}" for m, n in iterations.items())
+        )
+        lines.append(
+            "final identification error (mean absolute, physical units), held-out embodiments"
+        )
     header = f"{'robot':<9} {'parameter':<17} {'unit':<9}" + "".join(f"{m:>11}" for m in methods)
     lines.append(header)
     lines.append("-" * len(header))
     for robot in robots:
         for field in (*PAPER_JOINT, *PAPER_GENERAL):
             unit = JOINT_UNITS.get(field) or GENERAL_UNITS.get(field)
-            lines.append(f"{robot:<9} {field:<17} {unit:<9}" + "".join(f"{finals[m][robot][field]:11.4g}" for m in methods))
+            lines.append(
+                f"{robot:<9} {field:<17} {unit:<9}"
+                + "".join(f"{finals[m][robot][field]:11.4g}" for m in methods)
+            )
     table = "\n".join(lines)
     (out / "table.txt").write_text(table + "\n")
     _figure(results, out / "identification_errors.png")
@@ -190,10 +223,20 @@ def _figure(results: list[EvalResult], path: Path) -> None:
             ax = axes[row, col]
             for k, r in enumerate(results):
                 fin = r.per_robot_final()[robot]
-                ax.bar([i + k * width for i in range(len(fields))], [fin[f] for f in fields], width, label=r.method)
+                ax.bar(
+                    [i + k * width for i in range(len(fields))],
+                    [fin[f] for f in fields],
+                    width,
+                    label=r.method,
+                )
             units = [JOINT_UNITS.get(f) or GENERAL_UNITS.get(f) for f in fields]
             ax.set_xticks([i + 0.4 - width / 2 for i in range(len(fields))])
-            ax.set_xticklabels([f"{f}\n[{u}]" for f, u in zip(fields, units, strict=True)], rotation=45, ha="right", fontsize=7)
+            ax.set_xticklabels(
+                [f"{f}\n[{u}]" for f, u in zip(fields, units, strict=True)],
+                rotation=45,
+                ha="right",
+                fontsize=7,
+            )
             ax.set_yscale("log")
             ax.set_title(f"{robot}: {'joint-level' if row == 0 else 'general'}")
             if row == 0 and col == 0:

@@ -43,5 +43,12 @@ def make_env(
         raise TypeError(f"unknown env option(s) {sorted(unknown)}; valid: {sorted(valid)}")
     if isinstance(randomization, dict):
         randomization = RandomizationCfg(**randomization)
-    cfg = EnvCfg(num_envs=num_envs, robots=tuple(robots), randomization=randomization or RandomizationCfg(), **env_options)
-    return LeggedEnv(cfg, backend=backend, device=device, seed=seed, backend_options=backend_options)
+    cfg = EnvCfg(
+        num_envs=num_envs,
+        robots=tuple(robots),
+        randomization=randomization or RandomizationCfg(),
+        **env_options,
+    )
+    return LeggedEnv(
+        cfg, backend=backend, device=device, seed=seed, backend_options=backend_options
+    )

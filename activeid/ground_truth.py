@@ -48,14 +48,18 @@ def _pin():  # noqa: ANN202
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` in MuJoCo order ``w x y z``."""
+    """Rotation matrix ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` in MuJoCo order
+    ``w x y z``."""
     q = np.asarray(q, dtype=np.float64)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def mujoco_to_pinocchio_qpos(qpos: np.ndarray) -> np.ndarray:
@@ -89,7 +93,9 @@ class GroundTruth:
         joint_of_body = dict(zip(robot.joint_body.tolist(), range(robot.num_joints), strict=True))
         self.body_hinge = np.full(nb, -1, dtype=np.int64)  # hinge index of each body or -1
         model = pin.Model()
-        self.body_joint[0] = model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "root")
+        self.body_joint[0] = model.addJoint(
+            0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "root"
+        )
         for b in range(1, nb):
             parent = int(robot.body_parent[b])
             if b in joint_of_body:
@@ -156,14 +162,26 @@ class GroundTruth:
         rot = frame_r @ self._iquat_rot  # (N, B, 3, 3)
         i_com = rot @ (inertia[..., :, None] * np.swapaxes(rot, -1, -2))
         c = np.einsum("nbij,nbj->nbi", frame_r, ipos) + frame_p
-        i_origin = i_com + mass[..., None, None] * ((c * c).sum(-1)[..., None, None] * np.eye(3) - c[..., :, None] * c[..., None, :])
-        body_params = np.concatenate([
-            mass[..., None], mass[..., None] * c,
-            i_origin[..., [0, 0, 1, 0, 1, 2], [0, 1, 1, 2, 2, 2]],
-        ], axis=-1)
+        i_origin = i_com + mass[..., None, None] * (
+            (c * c).sum(-1)[..., None, None] * np.eye(3) - c[..., :, None] * c[..., None, :]
+        )
+        body_params = np.concatenate(
+            [
+                mass[..., None],
+                mass[..., None] * c,
+                i_origin[..., [0, 0, 1, 0, 1, 2], [0, 1, 1, 2, 2, 2]],
+            ],
+            axis=-1,
+        )
         joint_params = np.zeros((n, self.model.njoints, 10))
         np.add.at(joint_params, (slice(None), self.body_joint), body_params)
-        return {"place_r": place_r, "place_p": place_p, "params": joint_params, "frame_r": frame_r, "frame_p": frame_p}
+        return {
+            "place_r": place_r,
+            "place_p": place_p,
+            "params": joint_params,
+            "frame_r": frame_r,
+            "frame_p": frame_p,
+        }
 
     def compute(self, sample: EmbodimentSample) -> TensorDict:
         """Ground truth of every embodiment in ``sample`` at its nominal pose, in the trunk frame.
@@ -177,7 +195,11 @@ class GroundTruth:
         n, nj = sample.batch_size[0], self.robot.num_joints
         f = self._frames(sample)
         place_r, place_p, params = f["place_r"], f["place_p"], f["params"]
-        placements, inertias, from_params = model.jointPlacements, model.inertias, pin.Inertia.FromDynamicParameters
+        placements, inertias, from_params = (
+            model.jointPlacements,
+            model.inertias,
+            pin.Inertia.FromDynamicParameters,
+        )
         q_nom = sample.nominal_position.numpy()
         q = pin.neutral(model)
         zero_v = np.zeros(model.nv)
@@ -212,7 +234,8 @@ class GroundTruth:
 
 
 def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Rotations ``(..., 3, 3)`` taking unit vectors ``a (J, 3)`` onto ``b (N, J, 3)`` (shortest arc)."""
+    """Rotations ``(..., 3, 3)`` taking unit vectors ``a (J, 3)`` onto ``b (N, J, 3)``
+    (shortest arc)."""
     a = a / np.linalg.norm(a, axis=-1, keepdims=True)
     b = b / np.linalg.norm(b, axis=-1, keepdims=True)
     a = np.broadcast_to(a, b.shape)

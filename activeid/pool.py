@@ -26,12 +26,20 @@ import torch
 
 from activeid.descriptions import GENERAL_NORMALIZER, JOINT_NORMALIZER, describe
 from activeid.ground_truth import GroundTruth
-from activeid.randomization import DERIVED_FIELDS, EmbodimentSample, EmbodimentSampler, write_model_fields
+from activeid.randomization import (
+    DERIVED_FIELDS,
+    EmbodimentSample,
+    EmbodimentSampler,
+    write_model_fields,
+)
 from activeid.robots.model import RobotModel
 
 
 def embodiment_entries(
-    robot: RobotModel, sample: EmbodimentSample, truth: GroundTruth, scratch: mujoco.MjModel | None = None
+    robot: RobotModel,
+    sample: EmbodimentSample,
+    truth: GroundTruth,
+    scratch: mujoco.MjModel | None = None,
 ) -> dict[str, torch.Tensor]:
     """Everything a reset writes for each embodiment of ``sample``: model fields (with derived
     constants), descriptions, ground truth and actuation parameters, float64 on the CPU.
@@ -57,21 +65,23 @@ def embodiment_entries(
             derived[name][i] = getattr(m, name)
     out = {f"field.{k}": v for k, v in fields.items()}
     out.update({f"field.{k}": torch.from_numpy(v) for k, v in derived.items()})
-    out.update({
-        "joint_phys": desc.joint,
-        "joint_norm": JOINT_NORMALIZER.normalize(desc.joint),
-        "general_phys": desc.general,
-        "general_norm": GENERAL_NORMALIZER.normalize(desc.general),
-        "total_mass": gt["total_mass"],
-        "com": gt["com"],
-        "inertia": gt["inertia"],
-        "q_nominal": sample.nominal_position,
-        "max_torque": sample.max_torque,
-        "max_velocity": sample.max_velocity,
-        "jnt_range": sample.jnt_range,
-        "action_scale": sample.action_scale,
-        "spawn_height": desc.spawn_height,
-    })
+    out.update(
+        {
+            "joint_phys": desc.joint,
+            "joint_norm": JOINT_NORMALIZER.normalize(desc.joint),
+            "general_phys": desc.general,
+            "general_norm": GENERAL_NORMALIZER.normalize(desc.general),
+            "total_mass": gt["total_mass"],
+            "com": gt["com"],
+            "inertia": gt["inertia"],
+            "q_nominal": sample.nominal_position,
+            "max_torque": sample.max_torque,
+            "max_velocity": sample.max_velocity,
+            "jnt_range": sample.jnt_range,
+            "action_scale": sample.action_scale,
+            "spawn_height": desc.spawn_height,
+        }
+    )
     return out
 
 
@@ -105,12 +115,17 @@ class EmbodimentPool:
         self._scratch = copy.copy(robot.mjmodel)
         self._next = 0
         first = self._make(size, generator)
-        self.entries = {k: torch.empty((size, *v.shape[1:]), dtype=v.dtype, device=device) for k, v in first.items()}
+        self.entries = {
+            k: torch.empty((size, *v.shape[1:]), dtype=v.dtype, device=device)
+            for k, v in first.items()
+        }
         self._store(torch.arange(size, device=device), first)
         self.sampled = size
 
     def _make(self, n: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
-        entries = embodiment_entries(self.robot, self.sampler.sample(n, generator), self.truth, self._scratch)
+        entries = embodiment_entries(
+            self.robot, self.sampler.sample(n, generator), self.truth, self._scratch
+        )
         out = {}
         for k, v in entries.items():
             dtype = self.field_dtype if k.startswith("field.") else torch.float32
@@ -138,7 +153,11 @@ class EmbodimentPool:
 
     def state_dict(self) -> dict[str, object]:
         """The pool's contents and refresh pointer (for exact resume)."""
-        return {"entries": {k: v.cpu() for k, v in self.entries.items()}, "next": self._next, "sampled": self.sampled}
+        return {
+            "entries": {k: v.cpu() for k, v in self.entries.items()},
+            "next": self._next,
+            "sampled": self.sampled,
+        }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
         """Restore :meth:`state_dict`."""

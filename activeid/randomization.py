@@ -50,7 +50,12 @@ Range = tuple[float, float]
 
 #: Model constants that ``mj_setConst`` / ``mujoco_warp.set_const`` derive from the randomized
 #: fields (at ``qpos0``). Backends keep them per env; the embodiment pool precomputes them.
-DERIVED_FIELDS: tuple[str, ...] = ("body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0")
+DERIVED_FIELDS: tuple[str, ...] = (
+    "body_subtreemass",
+    "body_invweight0",
+    "dof_invweight0",
+    "actuator_acc0",
+)
 
 
 @dataclass
@@ -85,7 +90,9 @@ class RandomizationCfg:
             v = getattr(self, f.name)
             if isinstance(v, (tuple, list)):
                 if len(v) != 2 or v[0] > v[1]:
-                    raise ValueError(f"randomization.{f.name} must be (low, high) with low <= high, got {v}")
+                    raise ValueError(
+                        f"randomization.{f.name} must be (low, high) with low <= high, got {v}"
+                    )
                 setattr(self, f.name, (float(v[0]), float(v[1])))
             elif isinstance(v, float) and v < 0:
                 raise ValueError(f"randomization.{f.name} must be >= 0, got {v}")
@@ -134,15 +141,37 @@ class EmbodimentSample:
         n = self.batch_size[0]
 
         def full(name: str) -> torch.Tensor:
-            return torch.as_tensor(getattr(m, name), dtype=torch.float64).expand(n, *getattr(m, name).shape).clone()
+            return (
+                torch.as_tensor(getattr(m, name), dtype=torch.float64)
+                .expand(n, *getattr(m, name).shape)
+                .clone()
+            )
 
         b, j, g = robot.body_ids, robot.joint_ids, robot.geom_ids
         dof, qadr = robot.dof_adr, robot.qpos_adr
-        out = {name: full(name) for name in (
-            "body_pos", "body_mass", "body_inertia", "body_ipos", "jnt_axis", "jnt_range", "jnt_stiffness",
-            "qpos_spring", "dof_damping", "dof_armature", "dof_frictionloss", "geom_size", "geom_pos",
-            "geom_rbound", "geom_aabb", "actuator_gainprm", "actuator_biasprm", "actuator_forcerange",
-        )}
+        out = {
+            name: full(name)
+            for name in (
+                "body_pos",
+                "body_mass",
+                "body_inertia",
+                "body_ipos",
+                "jnt_axis",
+                "jnt_range",
+                "jnt_stiffness",
+                "qpos_spring",
+                "dof_damping",
+                "dof_armature",
+                "dof_frictionloss",
+                "geom_size",
+                "geom_pos",
+                "geom_rbound",
+                "geom_aabb",
+                "actuator_gainprm",
+                "actuator_biasprm",
+                "actuator_forcerange",
+            )
+        }
         out["body_pos"][:, b] = self.body_pos
         out["body_mass"][:, b] = self.body_mass
         out["body_inertia"][:, b] = self.body_inertia
@@ -202,12 +231,15 @@ def _uniform(gen: torch.Generator, shape: tuple[int, ...], r: Range) -> torch.Te
 def _rotate(v: torch.Tensor, axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Rodrigues rotation of ``v (..., 3)`` about unit ``axis (..., 3)`` by ``angle (...)``."""
     c, s = torch.cos(angle)[..., None], torch.sin(angle)[..., None]
-    return v * c + torch.cross(axis, v, dim=-1) * s + axis * (axis * v).sum(-1, keepdim=True) * (1 - c)
+    return (
+        v * c + torch.cross(axis, v, dim=-1) * s + axis * (axis * v).sum(-1, keepdim=True) * (1 - c)
+    )
 
 
 def _second_moments(inertia: torch.Tensor) -> torch.Tensor:
-    """Principal second moments of mass ``(..., 3)`` of principal inertias: ``(I_j + I_k - I_i) / 2``,
-    clamped at 0 (a nominal body on the triangle boundary may round slightly below)."""
+    """Principal second moments of mass ``(..., 3)`` of principal inertias:
+    ``(I_j + I_k - I_i) / 2``, clamped at 0 (a nominal body on the triangle boundary may round
+    slightly below)."""
     return ((inertia.sum(-1, keepdim=True) - 2 * inertia) / 2).clamp_min(0.0)
 
 
@@ -232,7 +264,9 @@ class EmbodimentSampler:
         cfg: Randomization ranges.
 
     Example:
-        >>> sampler = EmbodimentSampler(load_robot_model(get_robot("go2")), RandomizationCfg())  # doctest: +SKIP
+        >>> sampler = EmbodimentSampler(  # doctest: +SKIP
+        ...     load_robot_model(get_robot("go2")), RandomizationCfg()
+        ... )
         >>> sample = sampler.sample(8, torch.Generator().manual_seed(0))  # doctest: +SKIP
     """
 
@@ -298,7 +332,10 @@ class EmbodimentSampler:
         body_inertia = _repair_triangle(moments.roll(1, dims=-1) + moments.roll(-1, dims=-1))
         com_half = torch.full((nb, 1), cfg.link_com_offset, dtype=torch.float64)
         com_half[0] = cfg.trunk_com_offset
-        body_ipos = (nom["body_ipos"] + (2 * torch.rand((num, nb, 3), generator=g, dtype=torch.float64) - 1) * com_half) * s[:, None, None]
+        body_ipos = (
+            nom["body_ipos"]
+            + (2 * torch.rand((num, nb, 3), generator=g, dtype=torch.float64) - 1) * com_half
+        ) * s[:, None, None]
 
         axis = nom["jnt_axis"] / nom["jnt_axis"].norm(dim=-1, keepdim=True)
         rand_dir = torch.randn((num, nj, 3), generator=g, dtype=torch.float64)

@@ -63,8 +63,12 @@ def make_env_from_cfg(
         randomization=RandomizationCfg(**OmegaConf.to_container(cfg.randomization, resolve=True)),
         **env_kwargs,
     )
-    return LeggedEnv(env_cfg, backend=cfg.backend, device=cfg.device if device is None else device,
-                     seed=cfg.seed if seed is None else seed)
+    return LeggedEnv(
+        env_cfg,
+        backend=cfg.backend,
+        device=cfg.device if device is None else device,
+        seed=cfg.seed if seed is None else seed,
+    )
 
 
 def make_networks(cfg: DictConfig) -> tuple[Any, Any, Any]:
@@ -73,16 +77,24 @@ def make_networks(cfg: DictConfig) -> tuple[Any, Any, Any]:
 
     p, i = cfg.policy, cfg.identifier
     actor = make_urma_actor(
-        num_slots=p.num_slots, latent_dim=p.joint_latent_dim, core_hidden=tuple(p.core_hidden),
-        decoder_hidden=p.decoder_hidden, init_std=p.init_std,
+        num_slots=p.num_slots,
+        latent_dim=p.joint_latent_dim,
+        core_hidden=tuple(p.core_hidden),
+        decoder_hidden=p.decoder_hidden,
+        init_std=p.init_std,
     )
     critic = make_urma_critic(
-        privileged=p.critic_privileged, num_slots=p.num_slots, latent_dim=p.joint_latent_dim,
+        privileged=p.critic_privileged,
+        num_slots=p.num_slots,
+        latent_dim=p.joint_latent_dim,
         core_hidden=tuple(p.core_hidden),
     )
     identifier = make_identifier(
-        num_slots=i.num_slots, latent_dim=i.joint_latent_dim, embed_dim=i.encoder_hidden,
-        hidden_size=i.gru_hidden, decoder_hidden=i.decoder_hidden,
+        num_slots=i.num_slots,
+        latent_dim=i.joint_latent_dim,
+        embed_dim=i.encoder_hidden,
+        hidden_size=i.gru_hidden,
+        decoder_hidden=i.decoder_hidden,
     )
     return actor, critic, identifier
 
@@ -91,7 +103,9 @@ def _flat(td: TensorDictBase) -> dict[str, torch.Tensor]:
     return {k: v.cpu() for k, v in td.flatten_keys("/").items()}
 
 
-def _unflat(d: dict[str, torch.Tensor], batch: Sequence[int], device: torch.device) -> TensorDictBase:
+def _unflat(
+    d: dict[str, torch.Tensor], batch: Sequence[int], device: torch.device
+) -> TensorDictBase:
     return TensorDict(dict(d), batch_size=list(batch)).unflatten_keys("/").to(device)
 
 
@@ -103,10 +117,13 @@ class ActiveIdTrainer:
         env: The env (default: built from ``cfg``; under ``torchrun``, this rank's
             ``env.num_envs / world_size`` envs seeded with :func:`~activeid.distributed.rank_seed`).
         actions: ``"policy"`` (active identification) or a passive excitation used by the
-            baselines (``"hold"``, ``"random"``, ``"sine"``); passive runs train the identifier only.
+            baselines (``"hold"``, ``"random"``, ``"sine"``); passive runs train the identifier
+            only.
     """
 
-    def __init__(self, cfg: DictConfig, env: LeggedEnv | None = None, actions: str = "policy") -> None:
+    def __init__(
+        self, cfg: DictConfig, env: LeggedEnv | None = None, actions: str = "policy"
+    ) -> None:
         from activeid.modules import IdentificationLoss, IdentificationReward
 
         torch.manual_seed(cfg.seed)
@@ -124,18 +141,29 @@ class ActiveIdTrainer:
         distributed.broadcast_module(self.actor, self.critic, self.identifier)
         if self.rank > 0:
             torch.manual_seed(distributed.rank_seed(cfg.seed))
-        self.env = TransformedEnv(self.base_env, Compose(InitTracker(), self.identifier.make_tensordict_primer()))
+        self.env = TransformedEnv(
+            self.base_env, Compose(InitTracker(), self.identifier.make_tensordict_primer())
+        )
         self.actions = actions
         self.policy = TensorDictSequential(self.identifier, self.actor)
         self.ppo_loss = ClipPPOLoss(
-            self.actor, self.critic, clip_epsilon=cfg.loss.clip_epsilon, entropy_bonus=cfg.loss.entropy_coef > 0,
-            entropy_coeff=cfg.loss.entropy_coef, critic_coeff=cfg.loss.critic_coef, loss_critic_type="l2",
+            self.actor,
+            self.critic,
+            clip_epsilon=cfg.loss.clip_epsilon,
+            entropy_bonus=cfg.loss.entropy_coef > 0,
+            entropy_coeff=cfg.loss.entropy_coef,
+            critic_coeff=cfg.loss.critic_coef,
+            loss_critic_type="l2",
             # Several processes: the trainer normalizes over all ranks' minibatches instead.
             normalize_advantage=cfg.loss.normalize_advantage and self.world_size == 1,
         )
-        self.gae = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.lmbda, value_network=self.critic, average_gae=False)
+        self.gae = GAE(
+            gamma=cfg.loss.gamma, lmbda=cfg.loss.lmbda, value_network=self.critic, average_gae=False
+        )
         self.id_loss = IdentificationLoss(self.identifier)
-        self.reward = IdentificationReward(self.identifier, temperature=cfg.reward.temperature, mode="add")
+        self.reward = IdentificationReward(
+            self.identifier, temperature=cfg.reward.temperature, mode="add"
+        )
         params = list(self.identifier.parameters())
         if actions == "policy":
             params += list(self.actor.parameters()) + list(self.critic.parameters())
@@ -147,7 +175,9 @@ class ActiveIdTrainer:
         self.iteration = 0
         self.frames = 0
         self.carry = self.env.reset()
-        self._sine_phase = torch.rand(self.base_env.max_joints, generator=self.base_env.rng) * 6.2832
+        self._sine_phase = (
+            torch.rand(self.base_env.max_joints, generator=self.base_env.rng) * 6.2832
+        )
 
     # ----------------------------------------------------------------------------- collection
     def _passive_action(self, td: TensorDictBase) -> torch.Tensor:
@@ -157,13 +187,16 @@ class ActiveIdTrainer:
         if self.actions == "random":
             return torch.rand(n, j, generator=self.base_env.rng).to(self.device) * 2 - 1
         if self.actions == "sine":
-            # A chirp per joint: frequency sweeps 0.2 -> 2 x eval.sine_frequency_hz over the episode.
+            # A chirp per joint: frequency sweeps 0.2 -> 2 x eval.sine_frequency_hz over the
+            # episode.
             t = td.get(keys.STEP_COUNT).float() * 0.02  # (N, 1) seconds
             f0 = self.cfg.eval.sine_frequency_hz
             frac = t / max(self.cfg.env.episode_length_s, 1e-6)
             freq = f0 * (0.2 + 1.8 * frac)
             return 0.5 * torch.sin(6.2832 * freq * t + self._sine_phase.to(self.device))
-        raise ValueError(f"unknown action source {self.actions!r}; choose policy, hold, random or sine")
+        raise ValueError(
+            f"unknown action source {self.actions!r}; choose policy, hold, random or sine"
+        )
 
     @torch.no_grad()
     def collect(self, steps: int) -> TensorDictBase:
@@ -221,7 +254,17 @@ class ActiveIdTrainer:
                         flat.set(adv, distributed.standardize(flat.get(adv)))
                     ppo = self.ppo_loss(flat)
                     total = total + sum(v for k, v in ppo.items() if k.startswith("loss_"))
-                    losses.update(ppo.select(*[k for k in ppo.keys() if k.startswith("loss_") or k in ("kl_approx", "clip_fraction", "entropy", "explained_variance")]))
+                    losses.update(
+                        ppo.select(
+                            *[
+                                k
+                                for k in ppo.keys()
+                                if k.startswith("loss_")
+                                or k
+                                in ("kl_approx", "clip_fraction", "entropy", "explained_variance")
+                            ]
+                        )
+                    )
                 self.optimizer.zero_grad(set_to_none=True)
                 total.backward()
                 distributed.all_reduce_grads(self.params)  # mean over ranks (no-op in one process)
@@ -253,7 +296,9 @@ class ActiveIdTrainer:
             if not sel.any():
                 continue
             m = mask[sel][..., None].float()
-            ej = ((pj[sel] - tj[sel]).abs() * m).sum(dim=tuple(range(m.dim() - 1))) / m.sum().clamp_min(1)
+            ej = ((pj[sel] - tj[sel]).abs() * m).sum(
+                dim=tuple(range(m.dim() - 1))
+            ) / m.sum().clamp_min(1)
             eg = (pg[sel] - tg[sel]).abs().mean(dim=tuple(range(pg[sel].dim() - 1)))
             for field, sl in JOINT_SLICES.items():
                 out[f"{name}/error_{field}"] = float(ej[sl].mean())
@@ -274,18 +319,20 @@ class ActiveIdTrainer:
         self.iteration += 1
         self.frames += self.frames_per_iteration
         nxt = batch.get("next")
-        metrics.update({
-            "reward_id": float(nxt.get(keys.ID_REWARD).mean()),
-            "reward": float(nxt.get(keys.REWARD).mean()),
-            "done_fraction": float(nxt.get(keys.DONE).float().mean()),
-            "terminated_fraction": float(nxt.get(keys.TERMINATED).float().mean()),
-            "nan_resets": float(nxt.get(keys.NAN_RESETS).sum()),
-            "overflow_resets": float(nxt.get(keys.OVERFLOW_RESETS).sum()),
-            "lr": self._lr(),
-            "steps_per_s": self.frames_per_iteration / max(t_collect + t_update, 1e-9),
-            "collect_steps_per_s": self.frames_per_iteration / max(t_collect, 1e-9),
-            "frames": float(self.frames),
-        })
+        metrics.update(
+            {
+                "reward_id": float(nxt.get(keys.ID_REWARD).mean()),
+                "reward": float(nxt.get(keys.REWARD).mean()),
+                "done_fraction": float(nxt.get(keys.DONE).float().mean()),
+                "terminated_fraction": float(nxt.get(keys.TERMINATED).float().mean()),
+                "nan_resets": float(nxt.get(keys.NAN_RESETS).sum()),
+                "overflow_resets": float(nxt.get(keys.OVERFLOW_RESETS).sum()),
+                "lr": self._lr(),
+                "steps_per_s": self.frames_per_iteration / max(t_collect + t_update, 1e-9),
+                "collect_steps_per_s": self.frames_per_iteration / max(t_collect, 1e-9),
+                "frames": float(self.frames),
+            }
+        )
         metrics.update(self.robot_errors(batch))
         return distributed.reduce_metrics(metrics)  # mean over ranks, counts summed
 

@@ -14,11 +14,24 @@ from typing import Any
 from activeid.backends.base import RANDOMIZED_FIELDS, PhysicsBackend
 
 _has_mujoco = importlib.util.find_spec("mujoco") is not None
-_has_warp = importlib.util.find_spec("warp") is not None and importlib.util.find_spec("mujoco_warp") is not None
+_has_warp = (
+    importlib.util.find_spec("warp") is not None
+    and importlib.util.find_spec("mujoco_warp") is not None
+)
 
 BACKENDS: dict[str, tuple[str, str, bool, str]] = {
-    "mujoco": ("activeid.backends.mujoco_cpu", "MujocoCpuBackend", _has_mujoco, "pip install mujoco"),
-    "warp": ("activeid.backends.mujoco_warp", "MujocoWarpBackend", _has_warp, "pip install warp-lang mujoco-warp"),
+    "mujoco": (
+        "activeid.backends.mujoco_cpu",
+        "MujocoCpuBackend",
+        _has_mujoco,
+        "pip install mujoco",
+    ),
+    "warp": (
+        "activeid.backends.mujoco_warp",
+        "MujocoWarpBackend",
+        _has_warp,
+        "pip install warp-lang mujoco-warp",
+    ),
 }
 
 

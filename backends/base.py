@@ -9,8 +9,8 @@ Shapes: ``N = num_envs``; ``nq``, ``nv``, ``nu`` as in MuJoCo. All tensors live 
 :attr:`PhysicsBackend.device` and use :attr:`PhysicsBackend.dtype` (float64 on CPU MuJoCo,
 float32 on MuJoCo-Warp).
 
-Out of scope on purpose: rendering, contacts beyond the overflow flag, and anything that would need a
-host-device synchronization inside :meth:`PhysicsBackend.step`.
+Out of scope on purpose: rendering, contacts beyond the overflow flag, and anything that would need
+a host-device synchronization inside :meth:`PhysicsBackend.step`.
 """
 
 from __future__ import annotations

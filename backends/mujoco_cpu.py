@@ -35,7 +35,8 @@ def _bad_state_count(d: mujoco.MjData) -> int:
 
 
 class MujocoCpuBackend:
-    """``num_envs`` CPU MuJoCo simulations of one robot (see :class:`~activeid.backends.base.PhysicsBackend`).
+    """``num_envs`` CPU MuJoCo simulations of one robot (see
+    :class:`~activeid.backends.base.PhysicsBackend`).
 
     Args:
         mjmodel: The compiled nominal scene; each env gets its own copy.
@@ -43,7 +44,9 @@ class MujocoCpuBackend:
         device: Torch device of the tensors it returns (the simulation itself runs on the CPU).
     """
 
-    def __init__(self, mjmodel: mujoco.MjModel, num_envs: int, device: str | torch.device = "cpu") -> None:
+    def __init__(
+        self, mjmodel: mujoco.MjModel, num_envs: int, device: str | torch.device = "cpu"
+    ) -> None:
         self.num_envs = num_envs
         self.device = torch.device(device)
         self.dtype = torch.float64
@@ -117,17 +120,22 @@ class MujocoCpuBackend:
             env_ids = mask.nonzero().flatten().cpu()
             fields = {name: value[env_ids.to(value.device)] for name, value in fields.items()}
         ids = range(self.num_envs) if env_ids is None else env_ids.tolist()
-        # One conversion per field for the whole batch: per-env tensor->numpy calls dominate otherwise.
+        # One conversion per field for the whole batch: per-env tensor->numpy calls dominate
+        # otherwise.
         batch = {name: value.detach().cpu().numpy() for name, value in fields.items()}
         for k, i in enumerate(ids):
             m = self.models[i]
-            write_model_fields({name: getattr(m, name) for name in batch}, {n: v[k] for n, v in batch.items()})
+            write_model_fields(
+                {name: getattr(m, name) for name in batch}, {n: v[k] for n, v in batch.items()}
+            )
             if recompute:
                 mujoco.mj_setConst(m, self.datas[i])
 
     def read_field(self, name: str) -> torch.Tensor:
         """``(N, *shape)`` a copy of one model field over all envs."""
-        return torch.from_numpy(np.stack([getattr(m, name) for m in self.models]).astype(np.float64)).to(self.device)
+        return torch.from_numpy(
+            np.stack([getattr(m, name) for m in self.models]).astype(np.float64)
+        ).to(self.device)
 
     def get_state(self) -> dict[str, torch.Tensor]:
         """Full integration state ``(N, nstate)`` (``mjSTATE_INTEGRATION``) and model fields."""
@@ -137,7 +145,12 @@ class MujocoCpuBackend:
         for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
             mujoco.mj_getState(m, d, state[i], spec)
         out = {"integration": torch.from_numpy(state)}
-        out.update({f"model.{name}": self.read_field(name).cpu() for name in (*RANDOMIZED_FIELDS, *DERIVED_FIELDS)})
+        out.update(
+            {
+                f"model.{name}": self.read_field(name).cpu()
+                for name in (*RANDOMIZED_FIELDS, *DERIVED_FIELDS)
+            }
+        )
         return out
 
     def set_state(self, state: Mapping[str, torch.Tensor]) -> None:

@@ -48,11 +48,12 @@ import mujoco_warp as mjw
 import numpy as np
 import torch
 import warp as wp
-from activeid.backends.base import RANDOMIZED_FIELDS
-from activeid.randomization import DERIVED_FIELDS
 from mujoco_warp._src import types as _mjw_types
 from mujoco_warp._src import warp_util as _mjw_warp_util
 from mujoco_warp._src.io import _default_njmax
+
+from activeid.backends.base import RANDOMIZED_FIELDS
+from activeid.randomization import DERIVED_FIELDS
 
 if TYPE_CHECKING:
     from activeid.backends.base import PhysicsBackend

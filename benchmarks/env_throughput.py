@@ -351,7 +351,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             rollout_rows.append(
                 (robot, n, *bench_cpu_rollout(env, args.steps, args.nthread, args.repeats))
             )
-        print(f"  {robot} N={n} pool={pool}: env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s", flush=True)
+        print(
+            f"  {robot} N={n} pool={pool}: env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s", flush=True
+        )
         del env
 
     print_table(rows, card, args.backend)

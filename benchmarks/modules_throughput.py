@@ -22,11 +22,11 @@ import time
 from collections.abc import Callable
 
 import torch
-from activeid.modules import URMA, IdentificationLoss, MaskedTanhNormal, URMACritic, make_identifier
 from tensordict import TensorDict
 
 from activeid import keys as K
 from activeid.descriptions import GENERAL_DESCRIPTION_DIM, JOINT_DESCRIPTION_DIM
+from activeid.modules import URMA, IdentificationLoss, MaskedTanhNormal, URMACritic, make_identifier
 
 
 def _sync(device: torch.device) -> None:

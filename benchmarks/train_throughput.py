@@ -8,7 +8,8 @@ the PPO/identifier update (synchronized timers), and the physics-only steps/s of
 randomized models (``backend.step`` alone with the same decimation, graph replay on CUDA). Prints a
 markdown table, the card's name, peak memory, and one line per configuration:
 
-    summary: card=<gpu name without spaces> envs=<N> end_to_end_steps_per_s=<x> env_over_physics=<ratio>
+    summary: card=<gpu name without spaces> envs=<N> \
+end_to_end_steps_per_s=<x> env_over_physics=<ratio>
 
 ``env_over_physics`` is the env's throughput during collection (physics + glue) over physics-only.
 
@@ -64,7 +65,9 @@ def physics_only(trainer: ActiveIdTrainer, steps: int) -> float:
     ctrls = []
     for b in env.blocks:
         sim, jr = b.backend, b.model.num_joints
-        q = env.q_nominal[b.rows, :jr] + env.action_scale[b.rows, None] * (2 * torch.rand(sim.num_envs, jr, device=dev) - 1)
+        q = env.q_nominal[b.rows, :jr] + env.action_scale[b.rows, None] * (
+            2 * torch.rand(sim.num_envs, jr, device=dev) - 1
+        )
         ctrls.append(q.to(sim.device, sim.dtype))
     for b, c in zip(env.blocks, ctrls, strict=True):  # warm-up (graph capture)
         b.backend.step(c, SUBSTEPS)
@@ -112,7 +115,10 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     mem = {}
     if dev.type == "cuda":
         free, total = torch.cuda.mem_get_info(dev)
-        mem = {"torch_peak_gib": torch.cuda.max_memory_allocated(dev) / 2**30, "device_used_gib": (total - free) / 2**30}
+        mem = {
+            "torch_peak_gib": torch.cuda.max_memory_allocated(dev) / 2**30,
+            "device_used_gib": (total - free) / 2**30,
+        }
     return {
         "envs": cfg.env.num_envs,
         "end_to_end": frames / wall,
@@ -125,37 +131,58 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Parse options, run the configurations, print the table and summary lines."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--backend", default="warp", choices=("mujoco", "warp"))
     p.add_argument("--device", default=None)
     p.add_argument("--num-envs", type=int, nargs="+", default=[4096, 8192, 16384])
     p.add_argument("--iterations", type=int, default=2, help="timed iterations (after one warm-up)")
     p.add_argument("--physics-steps", type=int, default=50)
-    p.add_argument("overrides", nargs="*", help="extra recipe key=value items (e.g. loss.ppo_epochs=5)")
+    p.add_argument(
+        "overrides", nargs="*", help="extra recipe key=value items (e.g. loss.ppo_epochs=5)"
+    )
     args = p.parse_args(argv)
     device = args.device or ("cuda" if args.backend == "warp" else "cpu")
     card = torch.cuda.get_device_name(0) if device.startswith("cuda") else "cpu"
     print(f"card: {card} | backend: {args.backend} | torch {torch.__version__}")
     rows = []
     for n in args.num_envs:
-        cfg_args = [f"backend={args.backend}", f"device={device}", f"env.num_envs={n}", "logger.backend=''",
-                    "logger.progress_bar=false", *args.overrides]
+        cfg_args = [
+            f"backend={args.backend}",
+            f"device={device}",
+            f"env.num_envs={n}",
+            "logger.backend=''",
+            "logger.progress_bar=false",
+            *args.overrides,
+        ]
         rows.append(measure(cfg_args, args.iterations, args.physics_steps))
         r = rows[-1]
         print(f"  envs={n}: end-to-end {r['end_to_end']:,.0f} steps/s", flush=True)
-    print("\n| envs | end-to-end steps/s | env steps/s (collect) | physics-only steps/s | env/physics | "
-          "physics s | glue s | inference s | r_id s | GAE s | update s (incl. GAE) | torch peak GiB | device used GiB |")
+    print(
+        "\n| envs | end-to-end steps/s | env steps/s (collect) | physics-only steps/s "
+        "| env/physics | physics s | glue s | inference s | r_id s | GAE s "
+        "| update s (incl. GAE) | torch peak GiB | device used GiB |"
+    )
     print("|" + " ---: |" * 13)
     for r in rows:
-        print(f"| {r['envs']} | {r['end_to_end']:,.0f} | {r['env_sps']:,.0f} | {r['physics_sps']:,.0f} | "
-              f"{r['env_sps'] / r['physics_sps']:.2f} | {r['t_physics']:.2f} | {r['t_glue']:.2f} | "
-              f"{r['t_inference']:.2f} | {r['t_reward']:.2f} | {r['t_gae']:.2f} | {r['t_update']:.2f} | "
-              f"{r.get('torch_peak_gib', float('nan')):.1f} | {r.get('device_used_gib', float('nan')):.1f} |")
+        print(
+            f"| {r['envs']} | {r['end_to_end']:,.0f} | {r['env_sps']:,.0f} "
+            f"| {r['physics_sps']:,.0f} | "
+            f"{r['env_sps'] / r['physics_sps']:.2f} | {r['t_physics']:.2f} | {r['t_glue']:.2f} | "
+            f"{r['t_inference']:.2f} | {r['t_reward']:.2f} | {r['t_gae']:.2f} "
+            f"| {r['t_update']:.2f} | "
+            f"{r.get('torch_peak_gib', float('nan')):.1f} "
+            f"| {r.get('device_used_gib', float('nan')):.1f} |"
+        )
     print()
     card_id = "".join(card.split())
     for r in rows:
-        print(f"summary: card={card_id} envs={r['envs']} end_to_end_steps_per_s={r['end_to_end']:.1f} "
-              f"env_over_physics={r['env_sps'] / r['physics_sps']:.3f}")
+        print(
+            f"summary: card={card_id} envs={r['envs']} "
+            f"end_to_end_steps_per_s={r['end_to_end']:.1f} "
+            f"env_over_physics={r['env_sps'] / r['physics_sps']:.3f}"
+        )
 
 
 if __name__ == "__main__":

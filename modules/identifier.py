@@ -91,7 +91,6 @@ class IdentifierKeys(KeySet):
     core: NestedKey = "_identifier_core"
 
 
-
 class _Encoder(nn.Module):
     """Per-step URMA encoder: pooled joints plus general inputs -> GRU input embedding."""
 

@@ -638,7 +638,6 @@ class URMAKeys(KeySet):
     scale: NestedKey = "scale"
     value: NestedKey = "state_value"
 
-
     def observation_keys(self) -> list[NestedKey]:
         """The five policy inputs, in the order of :meth:`URMA.forward`."""
         return [

@@ -1,6 +1,7 @@
 """Evaluate a trained identifier on held-out embodiments, against passive baselines.
 
-    python recipes/evaluate.py checkpoint=runs/ppo_active_id/checkpoint.pt [out=DIR] [eval.num_embodiments=8 ...]
+    python recipes/evaluate.py checkpoint=runs/ppo_active_id/checkpoint.pt \\
+        [out=DIR] [eval.num_embodiments=8 ...]
 
 Uses the configuration saved in the checkpoint; ``key=value`` items override it (e.g. ``eval.*``,
 ``device``). Prints a table (final error per robot and parameter, active vs hold / random / sine)
@@ -22,25 +23,39 @@ from activeid.training import ActiveIdTrainer
 
 
 def main(argv: list[str]) -> int:
-    extra = dict(a.split("=", 1) for a in argv if a.split("=", 1)[0] in ("checkpoint", "out", "methods"))
+    extra = dict(
+        a.split("=", 1) for a in argv if a.split("=", 1)[0] in ("checkpoint", "out", "methods")
+    )
     rest = [a for a in argv if a.split("=", 1)[0] not in extra]
     if "checkpoint" not in extra:
-        print("usage: evaluate.py checkpoint=PATH [out=DIR] [methods=active,hold,random,sine] [key=value ...]", file=sys.stderr)
+        print(
+            "usage: evaluate.py checkpoint=PATH [out=DIR] [methods=active,hold,random,sine] "
+            "[key=value ...]",
+            file=sys.stderr,
+        )
         return 2
     try:
         state = load_checkpoint(extra["checkpoint"])
-        cfg = OmegaConf.merge(OmegaConf.structured(ExperimentCfg), state["config"], OmegaConf.from_dotlist(rest))
+        cfg = OmegaConf.merge(
+            OmegaConf.structured(ExperimentCfg), state["config"], OmegaConf.from_dotlist(rest)
+        )
         validate(cfg)
     except (ConfigError, FileNotFoundError, Exception) as err:  # one line, no traceback wall
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2
     if cfg.eval.seed == cfg.seed:
-        print("error: eval.seed must differ from the training seed (held-out embodiments)", file=sys.stderr)
+        print(
+            "error: eval.seed must differ from the training seed (held-out embodiments)",
+            file=sys.stderr,
+        )
         return 2
     methods = extra.get("methods", ",".join(METHODS)).split(",")
     if cfg.eval.baseline_iterations <= 0:  # give the baselines' identifiers the active run's budget
         cfg.eval.baseline_iterations = int(state["iteration"])
-    budget = {m: int(state["iteration"]) if m == "active" else cfg.eval.baseline_iterations for m in methods}
+    budget = {
+        m: int(state["iteration"]) if m == "active" else cfg.eval.baseline_iterations
+        for m in methods
+    }
     out = Path(extra.get("out", Path(extra["checkpoint"]).parent / "eval"))
     results = []
     for method in methods:
@@ -48,13 +63,18 @@ def main(argv: list[str]) -> int:
             trainer = ActiveIdTrainer(cfg)
             trainer.load_state_dict(state, networks_only=True)
         else:
-            print(f"training the {method} baseline's identifier ({cfg.eval.baseline_iterations} iterations)")
+            print(
+                f"training the {method} baseline's identifier "
+                f"({cfg.eval.baseline_iterations} iterations)"
+            )
             trainer = train_baseline(cfg, method, progress=True)
         results.append(evaluate_method(trainer, cfg, method))
         print(f"evaluated {method}")
     table = write_report(results, out, budget)
     print(table)
-    print(f"wrote {out}/table.txt, final_errors.csv, errors_over_time.csv, identification_errors.png")
+    print(
+        f"wrote {out}/table.txt, final_errors.csv, errors_over_time.csv, identification_errors.png"
+    )
     return 0
 
 

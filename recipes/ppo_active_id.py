@@ -64,14 +64,23 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
     if cfg.logger.backend and main_rank:
         from torchrl.record.loggers import get_logger
 
-        logger = get_logger(cfg.logger.backend, logger_name=str(cfg.logger.log_dir), experiment_name=cfg.logger.exp_name)
+        logger = get_logger(
+            cfg.logger.backend,
+            logger_name=str(cfg.logger.log_dir),
+            experiment_name=cfg.logger.exp_name,
+        )
 
     last = trainer.total_iterations
     if cfg.collector.run_iterations > 0:
         last = min(last, trainer.iteration + cfg.collector.run_iterations)
     first_metrics = None
-    bar = tqdm(total=last * trainer.frames_per_iteration, initial=trainer.frames, unit="step",
-               disable=not (cfg.logger.progress_bar and main_rank), dynamic_ncols=True)
+    bar = tqdm(
+        total=last * trainer.frames_per_iteration,
+        initial=trainer.frames,
+        unit="step",
+        disable=not (cfg.logger.progress_bar and main_rank),
+        dynamic_ncols=True,
+    )
     with StopRequest() as stop:
         # Every rank leaves at the same iteration, whichever saw the signal.
         while trainer.iteration < last and not distributed.any_rank(stop.requested):

@@ -26,6 +26,7 @@ CONTROL = {
     "t1": {"kp": 75.0, "kd": 2.0, "action_scale": 0.5},
 }
 
+
 # Joint velocity limits (rad/s). Go2: the authors' robot config (30.1 hip/thigh, 15.7 calf). The
 # others are approximate vendor motor specifications, chosen here: ANYmal C drives 7.5 rad/s; G1
 # 32 (hip, waist), 20 (knee), 37 (ankle, shoulder, elbow), 22 (wrist); T1 12.56 head (authors),
@@ -62,8 +63,12 @@ TERMINATION = {
     "t1": {"min_height_fraction": 0.5, "max_tilt": 1.0},
 }
 
-NAMES = {"go2": "Unitree Go2", "anymal_c": "ANYbotics ANYmal C", "g1": "Unitree G1 (29 DoF)",
-         "t1": "Booster T1 (23 DoF)"}
+NAMES = {
+    "go2": "Unitree Go2",
+    "anymal_c": "ANYbotics ANYmal C",
+    "g1": "Unitree G1 (29 DoF)",
+    "t1": "Booster T1 (23 DoF)",
+}
 
 
 def _round(x: object) -> object:
@@ -129,18 +134,20 @@ def convert(facts: dict) -> dict:
                 "max_velocity": _max_velocity(robot, j["name"]),
                 "home": home[j["name"]],
             }
-        bodies.append({
-            "name": b["name"],
-            "parent": b["parent"],
-            "pos": _round(b["pos"]),
-            "quat": _round(b["quat"]),
-            "mass": b["mass"],
-            "ipos": _round(b["ipos"]),
-            "iquat": _round(b["iquat"]),
-            "inertia": _round(b["inertia_diag"]),
-            "joint": joint,
-            "geoms": geoms.get(b["name"], []),
-        })
+        bodies.append(
+            {
+                "name": b["name"],
+                "parent": b["parent"],
+                "pos": _round(b["pos"]),
+                "quat": _round(b["quat"]),
+                "mass": b["mass"],
+                "ipos": _round(b["ipos"]),
+                "iquat": _round(b["iquat"]),
+                "inertia": _round(b["inertia_diag"]),
+                "joint": joint,
+                "geoms": geoms.get(b["name"], []),
+            }
+        )
     qpos = facts["home"]["qpos"]
     derived = facts["derived"]
     return {

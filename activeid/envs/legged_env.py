@@ -115,20 +115,31 @@ class LeggedEnv(EnvBase):
         if not robots:
             raise ValueError("env.robots must name at least one robot")
         if cfg.num_envs < len(robots):
-            raise ValueError(f"env.num_envs={cfg.num_envs} is smaller than the number of robots ({len(robots)})")
+            raise ValueError(
+                f"env.num_envs={cfg.num_envs} is smaller than the number of robots ({len(robots)})"
+            )
         super().__init__(device=torch.device(device), batch_size=torch.Size([cfg.num_envs]))
         self.cfg = cfg
         self.num_envs = cfg.num_envs
         self.backend_name = backend
         backend_cls = get_backend(backend)
-        counts = [cfg.num_envs // len(robots) + (1 if k < cfg.num_envs % len(robots) else 0) for k in range(len(robots))]
+        counts = [
+            cfg.num_envs // len(robots) + (1 if k < cfg.num_envs % len(robots) else 0)
+            for k in range(len(robots))
+        ]
         self.blocks: list[_RobotBlock] = []
         start = 0
         for name, count in zip(robots, counts, strict=True):
             model = load_robot_model(get_robot(name))
             sim = backend_cls(model.mjmodel, count, device=self.device, **(backend_options or {}))
             self.blocks.append(
-                _RobotBlock(model, EmbodimentSampler(model, cfg.randomization), GroundTruth(model), sim, slice(start, start + count))
+                _RobotBlock(
+                    model,
+                    EmbodimentSampler(model, cfg.randomization),
+                    GroundTruth(model),
+                    sim,
+                    slice(start, start + count),
+                )
             )
             start += count
         self.max_joints = max(b.model.num_joints for b in self.blocks)
@@ -152,8 +163,12 @@ class LeggedEnv(EnvBase):
             jr = b.model.num_joints
             self.robot_id[b.rows] = k
             self.joint_mask[b.rows, :jr] = True
-            self.nominal_joint_desc[b.rows, :jr] = JOINT_NORMALIZER.normalize(d.joint[0]).to(dev, f32)
-            self.nominal_general_desc[b.rows] = GENERAL_NORMALIZER.normalize(d.general[0]).to(dev, f32)
+            self.nominal_joint_desc[b.rows, :jr] = JOINT_NORMALIZER.normalize(d.joint[0]).to(
+                dev, f32
+            )
+            self.nominal_general_desc[b.rows] = GENERAL_NORMALIZER.normalize(d.general[0]).to(
+                dev, f32
+            )
         self.true_joint_phys = torch.zeros(n, j, JOINT_DESCRIPTION_DIM, dtype=f32, device=dev)
         self.true_general_phys = torch.zeros(n, GENERAL_DESCRIPTION_DIM, dtype=f32, device=dev)
         self.true_joint_norm = torch.zeros_like(self.true_joint_phys)
@@ -192,10 +207,17 @@ class LeggedEnv(EnvBase):
                     shape=(n,),
                 ),
                 keys.TARGET: Composite(
-                    {"joint": u(j, dj), "general": u(dg), "joint_physical": u(j, dj), "general_physical": u(dg)},
+                    {
+                        "joint": u(j, dj),
+                        "general": u(dg),
+                        "joint_physical": u(j, dj),
+                        "general_physical": u(dg),
+                    },
                     shape=(n,),
                 ),
-                keys.GROUND_TRUTH: Composite({"total_mass": u(1), "com": u(3), "inertia": u(3, 3)}, shape=(n,)),
+                keys.GROUND_TRUTH: Composite(
+                    {"total_mass": u(1), "com": u(3), "inertia": u(3, 3)}, shape=(n,)
+                ),
                 keys.INFO: Composite(
                     {
                         "nan_resets": Unbounded(shape=(n, 1), dtype=torch.int64, device=dev),
@@ -203,8 +225,12 @@ class LeggedEnv(EnvBase):
                     },
                     shape=(n,),
                 ),
-                keys.ROBOT_ID: Categorical(n=len(self.blocks), shape=(n,), dtype=torch.int64, device=dev),
-                keys.STEP_COUNT: Bounded(0, self.max_episode_steps, shape=(n, 1), dtype=torch.int64, device=dev),
+                keys.ROBOT_ID: Categorical(
+                    n=len(self.blocks), shape=(n,), dtype=torch.int64, device=dev
+                ),
+                keys.STEP_COUNT: Bounded(
+                    0, self.max_episode_steps, shape=(n, 1), dtype=torch.int64, device=dev
+                ),
             },
             shape=(n,),
         )
@@ -226,7 +252,13 @@ class LeggedEnv(EnvBase):
         if self.cfg.pool_size > 0:
             for b in self.blocks:
                 b.pool = EmbodimentPool(
-                    b.model, b.sampler, b.truth, self.cfg.pool_size, self.rng, self.device, b.backend.dtype
+                    b.model,
+                    b.sampler,
+                    b.truth,
+                    self.cfg.pool_size,
+                    self.rng,
+                    self.device,
+                    b.backend.dtype,
                 )
 
     def refresh_pools(self, count: int | None = None) -> None:
@@ -239,14 +271,17 @@ class LeggedEnv(EnvBase):
 
     # ----------------------------------------------------------------------------------- reset
     def _resample(self, block: _RobotBlock, local: torch.Tensor) -> None:
-        """Draw new embodiments for the block's ``local`` rows and place them at the nominal pose."""
+        """Draw new embodiments for the block's ``local`` rows and place them at the nominal
+        pose."""
         if local.numel() == 0:
             return
         dev, f32 = self.device, torch.float32
         sample = block.sampler.sample(local.numel(), self.rng)
         truth = block.truth.compute(sample)
         desc = describe(block.model, sample, truth)
-        block.backend.write_fields(sample.model_fields(block.model), env_ids=local.to(block.backend.device), recompute=True)
+        block.backend.write_fields(
+            sample.model_fields(block.model), env_ids=local.to(block.backend.device), recompute=True
+        )
         rows = local.to(dev) + block.rows.start
         jr = block.model.num_joints
         self.true_joint_phys[rows, :jr] = desc.joint.to(dev, f32)
@@ -267,13 +302,17 @@ class LeggedEnv(EnvBase):
         qvel = torch.zeros(sim.num_envs, sim.nv, dtype=sim.dtype, device=sim.device)
         q_joint = sample.nominal_position.clone()
         if self.cfg.init_joint_noise > 0:
-            noise = (2 * torch.rand(q_joint.shape, generator=self.rng, dtype=torch.float64) - 1) * self.cfg.init_joint_noise
+            noise = (
+                2 * torch.rand(q_joint.shape, generator=self.rng, dtype=torch.float64) - 1
+            ) * self.cfg.init_joint_noise
             lo, hi = sample.jnt_range.unbind(-1)
             q_joint = torch.minimum(torch.maximum(q_joint + noise, lo), hi)
         ids = local.to(sim.device)
         qpos[ids, 2] = (desc.spawn_height + 0.005).to(sim.device, sim.dtype)
         qpos[ids, 3] = 1.0
-        qpos[ids[:, None], torch.as_tensor(block.model.qpos_adr, device=sim.device)] = q_joint.to(sim.device, sim.dtype)
+        qpos[ids[:, None], torch.as_tensor(block.model.qpos_adr, device=sim.device)] = q_joint.to(
+            sim.device, sim.dtype
+        )
         mask = torch.zeros(sim.num_envs, dtype=torch.bool, device=sim.device)
         mask[ids] = True
         sim.reset(mask, qpos, qvel)
@@ -292,7 +331,9 @@ class LeggedEnv(EnvBase):
         them at their nominal pose: full-batch gathers and ``torch.where``, no host sync."""
         pool, rows, jr = block.pool, block.rows, block.model.num_joints
         n_r = rows.stop - rows.start
-        e = pool.gather(torch.randint(pool.size, (n_r,), generator=self.device_rng, device=self.device))
+        e = pool.gather(
+            torch.randint(pool.size, (n_r,), generator=self.device_rng, device=self.device)
+        )
 
         def put(buf: torch.Tensor, value: torch.Tensor) -> None:
             m = mask.view(-1, *([1] * (value.dim() - 1)))
@@ -316,12 +357,18 @@ class LeggedEnv(EnvBase):
         sim.write_fields(fields, mask=sim_mask, recompute=False)
         q_joint = e["q_nominal"]
         if self.cfg.init_joint_noise > 0:
-            noise = (2 * torch.rand(q_joint.shape, generator=self.device_rng, device=self.device) - 1) * self.cfg.init_joint_noise
-            q_joint = torch.minimum(torch.maximum(q_joint + noise, e["jnt_range"][..., 0]), e["jnt_range"][..., 1])
+            noise = (
+                2 * torch.rand(q_joint.shape, generator=self.device_rng, device=self.device) - 1
+            ) * self.cfg.init_joint_noise
+            q_joint = torch.minimum(
+                torch.maximum(q_joint + noise, e["jnt_range"][..., 0]), e["jnt_range"][..., 1]
+            )
         qpos = torch.zeros(n_r, sim.nq, dtype=sim.dtype, device=sim.device)
         qpos[:, 2] = (e["spawn_height"] + 0.005).to(sim.device, sim.dtype)
         qpos[:, 3] = 1.0
-        qpos[:, torch.as_tensor(block.model.qpos_adr, device=sim.device)] = q_joint.to(sim.device, sim.dtype)
+        qpos[:, torch.as_tensor(block.model.qpos_adr, device=sim.device)] = q_joint.to(
+            sim.device, sim.dtype
+        )
         sim.reset(sim_mask, qpos, torch.zeros(n_r, sim.nv, dtype=sim.dtype, device=sim.device))
 
     def _reset_rows(self, mask: torch.Tensor) -> None:
@@ -335,9 +382,21 @@ class LeggedEnv(EnvBase):
 
     # ------------------------------------------------------------------------ state snapshots
     _STATE_BUFFERS = (
-        "true_joint_phys", "true_general_phys", "true_joint_norm", "true_general_norm", "gt_total_mass",
-        "gt_com", "gt_inertia", "q_nominal", "action_scale", "max_torque", "max_velocity", "spawn_height",
-        "prev_action", "step_count", "_last_qd",
+        "true_joint_phys",
+        "true_general_phys",
+        "true_joint_norm",
+        "true_general_norm",
+        "gt_total_mass",
+        "gt_com",
+        "gt_inertia",
+        "q_nominal",
+        "action_scale",
+        "max_torque",
+        "max_velocity",
+        "spawn_height",
+        "prev_action",
+        "step_count",
+        "_last_qd",
     )
 
     def get_state(self) -> dict:
@@ -363,7 +422,9 @@ class LeggedEnv(EnvBase):
                 b.pool.load_state_dict(p)
 
     # ------------------------------------------------------------------------------------ step
-    def _gather_state(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _gather_state(
+        self,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Padded state over all robots: root ``(N, 7)``, root velocity ``(N, 6)``, joint
         positions, velocities and torques ``(N, J)``, in float32 on the env device."""
         n, j, dev = self.num_envs, self.max_joints, self.device
@@ -390,7 +451,10 @@ class LeggedEnv(EnvBase):
         limits = torque_speed_limits(self._last_qd, self.max_torque, self.max_velocity)
         for b in self.blocks:
             sim, jr = b.backend, b.model.num_joints
-            sim.write_fields({"actuator_forcerange": limits[b.rows, :jr].to(sim.device, sim.dtype)}, recompute=False)
+            sim.write_fields(
+                {"actuator_forcerange": limits[b.rows, :jr].to(sim.device, sim.dtype)},
+                recompute=False,
+            )
             sim.step(target[b.rows, :jr].to(sim.device, sim.dtype), SUBSTEPS)
         self.prev_action = action
         self.step_count += 1
@@ -398,16 +462,18 @@ class LeggedEnv(EnvBase):
         gathered = self._gather_state()
         root, root_vel, q, qd, tau = gathered
         state = torch.cat([root, root_vel, q, qd], dim=-1)
-        exploded = ~torch.isfinite(state).all(-1) | (root_vel.abs().amax(-1) > self.cfg.max_joint_velocity)
+        exploded = ~torch.isfinite(state).all(-1) | (
+            root_vel.abs().amax(-1) > self.cfg.max_joint_velocity
+        )
         exploded = exploded | (qd.abs().amax(-1) > self.cfg.max_joint_velocity)
         exploded = exploded & ~overflow
         height, up_z = trunk_height_and_up(root)
         fell = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         for b in self.blocks:
             spec = b.model.spec
-            fell[b.rows] = (height[b.rows] < spec.min_height_fraction * self.spawn_height[b.rows]) | (
-                up_z[b.rows] < torch.cos(torch.tensor(spec.max_tilt))
-            )
+            fell[b.rows] = (
+                height[b.rows] < spec.min_height_fraction * self.spawn_height[b.rows]
+            ) | (up_z[b.rows] < torch.cos(torch.tensor(spec.max_tilt)))
         terminated = (fell | exploded | overflow)[:, None]
         truncated = (self.step_count >= self.max_episode_steps) & ~terminated
         out = self._observe(exploded[:, None].long(), overflow[:, None].long(), gathered)

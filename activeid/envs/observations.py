@@ -15,7 +15,8 @@ ANGULAR_VELOCITY_SCALE = 5.0
 
 
 def quat_rotate_inverse(quat: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Rotate world vectors ``v (N, 3)`` into the frame of unit quaternions ``quat (N, 4)`` (wxyz)."""
+    """Rotate world vectors ``v (N, 3)`` into the frame of unit quaternions ``quat (N, 4)``
+    (wxyz)."""
     w, xyz = quat[:, :1], quat[:, 1:]
     t = 2.0 * torch.cross(xyz, v, dim=-1)
     return v - w * t + torch.cross(xyz, t, dim=-1)
@@ -50,4 +51,6 @@ def general_state(root: torch.Tensor, root_vel: torch.Tensor) -> torch.Tensor:
     quat = root[:, 3:7] / root[:, 3:7].norm(dim=-1, keepdim=True).clamp_min(1e-9)
     gravity = torch.zeros_like(root[:, :3])
     gravity[:, 2] = -1.0
-    return torch.cat([root_vel[:, 3:6] / ANGULAR_VELOCITY_SCALE, quat_rotate_inverse(quat, gravity)], dim=-1)
+    return torch.cat(
+        [root_vel[:, 3:6] / ANGULAR_VELOCITY_SCALE, quat_rotate_inverse(quat, gravity)], dim=-1
+    )

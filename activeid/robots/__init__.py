@@ -50,11 +50,18 @@ def get_robot(
         from activeid.robots.mjcf import spec_from_mjcf
 
         return spec_from_mjcf(
-            Path(text), trunk=trunk, foot_geoms=foot_geoms, kp=kp, kd=kd,
-            action_scale=action_scale, max_velocity=max_velocity, max_torque=max_torque,
+            Path(text),
+            trunk=trunk,
+            foot_geoms=foot_geoms,
+            kp=kp,
+            kd=kd,
+            action_scale=action_scale,
+            max_velocity=max_velocity,
+            max_torque=max_torque,
         )
     raise KeyError(
-        f"unknown robot {text!r}; known robots: {', '.join(ROBOT_NAMES)} (or a path to an MJCF .xml file)"
+        f"unknown robot {text!r}; known robots: {', '.join(ROBOT_NAMES)} "
+        "(or a path to an MJCF .xml file)"
     )
 
 

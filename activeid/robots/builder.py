@@ -140,7 +140,10 @@ def _check_structure(spec: mujoco.MjSpec, robot: RobotSpec) -> mujoco.MjsBody:
                 "supported below the free base"
             )
     for b in spec.bodies:
-        if b.name != "world" and len([j for j in b.joints if j.type != mujoco.mjtJoint.mjJNT_FREE]) > 1:
+        if (
+            b.name != "world"
+            and len([j for j in b.joints if j.type != mujoco.mjtJoint.mjJNT_FREE]) > 1
+        ):
             raise RobotModelError(f"{robot.name}: body {b.name!r} has more than one hinge joint")
     hinges = [j for j in spec.joints if j.type == mujoco.mjtJoint.mjJNT_HINGE]
     if not hinges:
@@ -177,10 +180,15 @@ def build_scene(robot: RobotSpec) -> mujoco.MjSpec:
     missing = feet - known
     if missing:
         raise RobotModelError(
-            f"{robot.name}: foot geoms not found: {sorted(missing)}; named geoms: {sorted(n for n in known if n)}"
+            f"{robot.name}: foot geoms not found: {sorted(missing)}; "
+            f"named geoms: {sorted(n for n in known if n)}"
         )
     for g in spec.geoms:
-        if g.type in (mujoco.mjtGeom.mjGEOM_MESH, mujoco.mjtGeom.mjGEOM_HFIELD, mujoco.mjtGeom.mjGEOM_SDF):
+        if g.type in (
+            mujoco.mjtGeom.mjGEOM_MESH,
+            mujoco.mjtGeom.mjGEOM_HFIELD,
+            mujoco.mjtGeom.mjGEOM_SDF,
+        ):
             # Visual meshes are fine; mesh colliders are not (primitives only, for throughput).
             g.contype, g.conaffinity = 0, 0
             continue

@@ -57,18 +57,24 @@ def spec_from_mjcf(
         if model.jnt_actfrclimited[j]:
             limit = float(np.max(np.abs(model.jnt_actfrcrange[j])))
         for a in range(model.nu):
-            if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT and model.actuator_trnid[a, 0] == j:
+            if (
+                model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
+                and model.actuator_trnid[a, 0] == j
+            ):
                 gear = abs(float(model.actuator_gear[a, 0])) or 1.0
                 if model.actuator_forcelimited[a]:
                     limit = limit or gear * float(np.max(np.abs(model.actuator_forcerange[a])))
-                elif model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE and model.actuator_ctrllimited[a]:
+                elif (
+                    model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE
+                    and model.actuator_ctrllimited[a]
+                ):
                     limit = limit or gear * float(np.max(np.abs(model.actuator_ctrlrange[a])))
         if limit is None:
             limit = max_torque
         if limit is None:
             raise RobotModelError(
-                f"{path}: joint {name(j)!r} has no torque limit (no actuatorfrcrange, forcerange or "
-                "motor ctrlrange); pass max_torque=..."
+                f"{path}: joint {name(j)!r} has no torque limit "
+                "(no actuatorfrcrange, forcerange or motor ctrlrange); pass max_torque=..."
             )
         torque[name(j)] = limit
     qpos = model.key_qpos[0] if model.nkey else model.qpos0

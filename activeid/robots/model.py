@@ -130,7 +130,9 @@ def load_robot_model(spec: RobotSpec) -> RobotModel:
     if not np.array_equal(act_joint, joint_ids):
         raise AssertionError("actuators must drive the hinge joints in order")
     floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_NAME)
-    geom_ids = np.array([g for g in range(m.ngeom) if g != floor and int(m.geom_bodyid[g]) in index])
+    geom_ids = np.array(
+        [g for g in range(m.ngeom) if g != floor and int(m.geom_bodyid[g]) in index]
+    )
     geom_body = np.array([index[int(m.geom_bodyid[g])] for g in geom_ids])
     collider = (m.geom_contype[geom_ids] != 0) | (m.geom_conaffinity[geom_ids] != 0)
     foot = np.array([k for k, g in enumerate(geom_ids) if m.nuser_geom and m.geom_user[g, 0] > 0.5])

@@ -14,8 +14,16 @@ from activeid.pool import DERIVED_FIELDS
 
 
 def _pool_env(seed: int = 0, backend: str = "mujoco", **kw: object):  # noqa: ANN202
-    return make_env(backend=backend, robots=("go2", "t1"), num_envs=4, seed=seed, pool_size=8,
-                    pool_refresh=3, init_joint_noise=0.05, **kw)
+    return make_env(
+        backend=backend,
+        robots=("go2", "t1"),
+        num_envs=4,
+        seed=seed,
+        pool_size=8,
+        pool_refresh=3,
+        init_joint_noise=0.05,
+        **kw,
+    )
 
 
 def _run(env, steps: int, seed: int = 1) -> torch.Tensor:  # noqa: ANN001
@@ -39,7 +47,9 @@ def test_pool_reset_writes_consistent_derived_constants() -> None:
             fresh = copy.copy(m)
             mujoco.mj_setConst(fresh, mujoco.MjData(fresh))
             for name in DERIVED_FIELDS:
-                np.testing.assert_allclose(getattr(m, name), getattr(fresh, name), rtol=1e-12, atol=1e-12)
+                np.testing.assert_allclose(
+                    getattr(m, name), getattr(fresh, name), rtol=1e-12, atol=1e-12
+                )
 
 
 def test_pool_partial_reset_touches_only_masked_rows() -> None:
@@ -58,7 +68,9 @@ def test_pool_partial_reset_touches_only_masked_rows() -> None:
         if not torch.equal(out["target", "general"][1], before_target[1]):
             break
     assert not torch.equal(out["target", "general"][1], before_target[1])
-    torch.testing.assert_close(out["target", "general"][[0, 2, 3]], before_target[[0, 2, 3]], rtol=0, atol=0)
+    torch.testing.assert_close(
+        out["target", "general"][[0, 2, 3]], before_target[[0, 2, 3]], rtol=0, atol=0
+    )
     np.testing.assert_array_equal(env.blocks[0].backend.models[0].body_mass, before_mass[0])
     assert torch.equal(env.blocks[0].backend.qpos[0], before_qpos[0])
     assert out["step_count"][1].item() == 0
@@ -100,7 +112,8 @@ def test_pool_refresh_replaces_entries_and_state_resumes_exactly() -> None:
 
 @pytest.mark.warp
 def test_pool_on_warp_cpu_device_gives_finite_rollout() -> None:
-    """The warp backend takes pool resets through its masked field write (warp on the CPU device)."""
+    """The warp backend takes pool resets through its masked field write (warp on the CPU
+    device)."""
     pytest.importorskip("mujoco_warp")
     env = make_env(backend="warp", device="cpu", robots=("go2",), num_envs=2, pool_size=4)
     td = env.rollout(5, break_when_any_done=False)

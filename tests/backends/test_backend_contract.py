@@ -15,8 +15,8 @@ from collections.abc import Callable
 
 import pytest
 import torch
-from activeid.backends import PhysicsBackend
 
+from activeid.backends import PhysicsBackend
 from activeid.robots import get_robot
 from activeid.robots.builder import SUBSTEPS
 from activeid.robots.model import RobotModel, load_robot_model

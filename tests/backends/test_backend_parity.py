@@ -34,10 +34,9 @@ import torch
 pytest.importorskip("mujoco_warp")
 mujoco_warp_backend = pytest.importorskip("activeid.backends.mujoco_warp")
 
-from activeid.backends.mujoco_cpu import MujocoCpuBackend  # noqa: E402
-
 import activeid.envs.legged_env as legged_env  # noqa: E402
 from activeid import keys  # noqa: E402
+from activeid.backends.mujoco_cpu import MujocoCpuBackend  # noqa: E402
 from activeid.envs import LeggedEnv  # noqa: E402
 from activeid.factory import make_env  # noqa: E402
 from activeid.randomization import EmbodimentSampler, RandomizationCfg  # noqa: E402

@@ -4,6 +4,12 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.modules import set_recurrent_mode
+
+from activeid import keys as K
+from activeid.descriptions import GENERAL_NORMALIZER, JOINT_NORMALIZER
 from activeid.modules import (
     IdentificationLoss,
     IdentificationNet,
@@ -11,12 +17,6 @@ from activeid.modules import (
     make_urma_actor,
     predictions_to_physical,
 )
-from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
-from torchrl.modules import set_recurrent_mode
-
-from activeid import keys as K
-from activeid.descriptions import GENERAL_NORMALIZER, JOINT_NORMALIZER
 
 
 def _net(sizes, **kwargs) -> IdentificationNet:

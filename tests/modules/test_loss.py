@@ -4,13 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from activeid.modules import (
-    IdentificationLoss,
-    IdentificationReward,
-    make_identifier,
-    make_urma_actor,
-    make_urma_critic,
-)
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.objectives import ClipPPOLoss
@@ -18,6 +11,13 @@ from torchrl.objectives.value import GAE
 
 from activeid import keys as K
 from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
+from activeid.modules import (
+    IdentificationLoss,
+    IdentificationReward,
+    make_identifier,
+    make_urma_actor,
+    make_urma_critic,
+)
 
 
 def _hand_batch() -> TensorDict:

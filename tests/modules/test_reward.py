@@ -6,16 +6,16 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
+
+from activeid import keys as K
 from activeid.modules import (
     IdentificationReward,
     identification_reward,
     make_identifier,
     make_urma_actor,
 )
-from tensordict import TensorDict
-from tensordict.nn import TensorDictSequential
-
-from activeid import keys as K
 
 
 def _next(key):

@@ -6,6 +6,11 @@ import math
 
 import pytest
 import torch
+from tensordict.nn import set_interaction_type
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from activeid import keys as K
 from activeid.modules import (
     URMA,
     JointEncoder,
@@ -16,11 +21,6 @@ from activeid.modules import (
     make_urma_actor,
     make_urma_critic,
 )
-from tensordict.nn import set_interaction_type
-from torchrl.objectives import ClipPPOLoss
-from torchrl.objectives.value import GAE
-
-from activeid import keys as K
 
 OBS_KEYS = URMAKeys().observation_keys()
 

@@ -25,16 +25,35 @@ EPOCHS, MINIBATCHES, TOTAL_ENVS = 2, 2, 8
 # no entropy bonus (a sampled estimate for the TanhNormal policy). Advantage normalization on (the
 # default; the ranks normalize with the statistics of the union).
 SMALL = [
-    "robots=[go2,anymal_c]", "collector.rollout_steps=16", "policy.num_slots=8",
-    "policy.core_hidden=[32]", "policy.decoder_hidden=16", "identifier.num_slots=8",
-    "identifier.encoder_hidden=32", "identifier.gru_hidden=32", "identifier.decoder_hidden=16",
-    "logger.progress_bar=false", "checkpoint.every=1", "loss.normalize_advantage=true",
-    "loss.entropy_coef=0.0", f"loss.ppo_epochs={EPOCHS}", f"loss.num_minibatches={MINIBATCHES}",
-    f"env.num_envs={TOTAL_ENVS}", "collector.total_frames=1024",
+    "robots=[go2,anymal_c]",
+    "collector.rollout_steps=16",
+    "policy.num_slots=8",
+    "policy.core_hidden=[32]",
+    "policy.decoder_hidden=16",
+    "identifier.num_slots=8",
+    "identifier.encoder_hidden=32",
+    "identifier.gru_hidden=32",
+    "identifier.decoder_hidden=16",
+    "logger.progress_bar=false",
+    "checkpoint.every=1",
+    "loss.normalize_advantage=true",
+    "loss.entropy_coef=0.0",
+    f"loss.ppo_epochs={EPOCHS}",
+    f"loss.num_minibatches={MINIBATCHES}",
+    f"env.num_envs={TOTAL_ENVS}",
+    "collector.total_frames=1024",
 ]
 # Metrics that are means over samples (so the mean over ranks is the union's value).
-MEAN_METRICS = ("loss_objective", "loss_critic", "loss_identification", "mse_joint", "mse_general",
-                "kl_approx", "clip_fraction", "grad_norm")
+MEAN_METRICS = (
+    "loss_objective",
+    "loss_critic",
+    "loss_identification",
+    "mse_joint",
+    "mse_general",
+    "kl_approx",
+    "clip_fraction",
+    "grad_norm",
+)
 
 
 def _env() -> dict[str, str]:
@@ -166,8 +185,10 @@ def test_update_equals_single_process_update_on_union(ranks: tuple[list[dict], P
     metrics = single.update(batch, perms)
     dev = _max_dev(single.params, r0["after_update"])
     moved = _max_dev(r0["after_update"], r0["init"])
-    print(f"\nmax |param(2 processes) - param(1 process on the union)| = {dev:.2e} "
-          f"(the update moved parameters by up to {moved:.2e})")
+    print(
+        f"\nmax |param(2 processes) - param(1 process on the union)| = {dev:.2e} "
+        f"(the update moved parameters by up to {moved:.2e})"
+    )
     assert moved > 1e-4  # the update did something
     assert dev < 1e-6
     for key in MEAN_METRICS:

@@ -18,16 +18,28 @@ RECIPE = ROOT / "recipes" / "ppo_active_id.py"
 EVALUATE = ROOT / "recipes" / "evaluate.py"
 CONFIG = ROOT / "recipes" / "configs" / "ppo_active_id.yaml"
 TINY = [
-    "robots=[go2,t1]", "env.num_envs=2", "collector.rollout_steps=16", "collector.total_frames=64",
-    "loss.ppo_epochs=1", "loss.num_minibatches=2", "policy.num_slots=8", "policy.core_hidden=[32]",
-    "policy.decoder_hidden=16", "identifier.num_slots=8", "identifier.encoder_hidden=32",
-    "identifier.gru_hidden=32", "identifier.decoder_hidden=16", "logger.progress_bar=false",
+    "robots=[go2,t1]",
+    "env.num_envs=2",
+    "collector.rollout_steps=16",
+    "collector.total_frames=64",
+    "loss.ppo_epochs=1",
+    "loss.num_minibatches=2",
+    "policy.num_slots=8",
+    "policy.core_hidden=[32]",
+    "policy.decoder_hidden=16",
+    "identifier.num_slots=8",
+    "identifier.encoder_hidden=32",
+    "identifier.gru_hidden=32",
+    "identifier.decoder_hidden=16",
+    "logger.progress_bar=false",
     "checkpoint.every=1",
 ]
 
 
 def _run(script: Path, args: list[str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    return subprocess.run(
+        [sys.executable, str(script), *args], capture_output=True, text=True, cwd=ROOT, timeout=600
+    )
 
 
 def test_recipe_smoke_train_resume_evaluate(tmp_path: Path) -> None:
@@ -44,10 +56,23 @@ def test_recipe_smoke_train_resume_evaluate(tmp_path: Path) -> None:
     assert load_checkpoint(ckpt)["iteration"] == 2
     assert any((tmp_path / "smoke" / "scalars").glob("mse_joint*.csv"))
     out = tmp_path / "eval"
-    ev = _run(EVALUATE, [f"checkpoint={ckpt}", f"out={out}", "env.episode_length_s=0.2", "eval.num_embodiments=1",
-                         "eval.baseline_iterations=1"])
+    ev = _run(
+        EVALUATE,
+        [
+            f"checkpoint={ckpt}",
+            f"out={out}",
+            "env.episode_length_s=0.2",
+            "eval.num_embodiments=1",
+            "eval.baseline_iterations=1",
+        ],
+    )
     assert ev.returncode == 0, ev.stderr[-2000:]
-    for name in ("table.txt", "final_errors.csv", "errors_over_time.csv", "identification_errors.png"):
+    for name in (
+        "table.txt",
+        "final_errors.csv",
+        "errors_over_time.csv",
+        "identification_errors.png",
+    ):
         assert (out / name).stat().st_size > 0, name
     table = (out / "table.txt").read_text()
     assert "rotor_inertia" in table and "total_mass" in table and "sine" in table
@@ -76,11 +101,16 @@ def test_resume_is_exact(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("arg", "message"),
-    [("nope=1", "nope"), ("backend=bullet", "backend"), ("robots=[spot]", "unknown robot"),
-     ("env.num_envs=abc", "num_envs")],
+    [
+        ("nope=1", "nope"),
+        ("backend=bullet", "backend"),
+        ("robots=[spot]", "unknown robot"),
+        ("env.num_envs=abc", "num_envs"),
+    ],
 )
 def test_recipe_config_errors_exit_nonzero_with_one_line(arg: str, message: str) -> None:
-    """An unknown key, a bad backend, a bad robot or a wrong type: exit 2 with a one-line message."""
+    """An unknown key, a bad backend, a bad robot or a wrong type: exit 2 with a one-line
+    message."""
     res = _run(RECIPE, [arg])
     assert res.returncode == 2
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
@@ -90,7 +120,11 @@ def test_recipe_config_errors_exit_nonzero_with_one_line(arg: str, message: str)
 def test_load_cfg_merges_backend_overlay_and_cli() -> None:
     """backend=warp merges the paper-scale overlay; CLI items override both."""
     cfg = load_cfg(CONFIG, ["backend=warp", "loss.clip_epsilon=0.2"])
-    assert cfg.env.num_envs == 4096 and cfg.collector.rollout_steps == 128 and cfg.loss.num_minibatches == 16
+    assert (
+        cfg.env.num_envs == 4096
+        and cfg.collector.rollout_steps == 128
+        and cfg.loss.num_minibatches == 16
+    )
     assert cfg.loss.clip_epsilon == 0.2 and cfg.device == "cuda"
     assert load_cfg(CONFIG, []).backend == "mujoco"
     with pytest.raises(ConfigError):
