@@ -125,10 +125,16 @@ class LoggerCfg:
 
 @dataclass
 class CheckpointCfg:
-    """``checkpoint``: every ``every`` iterations and on SIGINT/SIGTERM (atomic writes)."""
+    """``checkpoint``: every ``every`` iterations and on SIGINT/SIGTERM (atomic writes).
+
+    ``checkpoint.pt`` holds everything (networks, optimizer, counters, RNG, env and rollout
+    state) and resumes bit for bit. With ``portable``, a ``weights.pt`` beside it holds only the networks,
+    optimizer and counters: small enough to move a run between machines (e.g. GPU calls); resuming
+    from it starts fresh envs.
+    """
 
     every: int = 10
-    keep_last: bool = True
+    portable: bool = False
 
 
 @dataclass

@@ -337,8 +337,11 @@ class ActiveIdTrainer:
         return distributed.reduce_metrics(metrics)  # mean over ranks, counts summed
 
     # ---------------------------------------------------------------------------- checkpoints
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self, env_state: bool = True) -> dict[str, Any]:
         """Everything a resumed run needs to continue exactly (plain tensors and values).
+
+        With ``env_state=False`` the per-rank part is left out (``"ranks": []``): a small,
+        portable checkpoint whose resume starts fresh envs. Not collective then.
 
         The networks, optimizer, iteration and frames are the same on every rank; the per-rank
         part (env state, rollout carry, RNG states) is a list by rank under ``"ranks"``, beside
@@ -355,7 +358,7 @@ class ActiveIdTrainer:
             "identifier": self.identifier.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "world_size": self.world_size,
-            "ranks": distributed.gather_to_main(self._rank_state()),
+            "ranks": distributed.gather_to_main(self._rank_state()) if env_state else [],
         }
 
     def _rank_state(self) -> dict[str, Any]:
@@ -384,9 +387,12 @@ class ActiveIdTrainer:
         self.iteration, self.frames = int(state["iteration"]), int(state["frames"])
         # Checkpoints from before multi-process training hold one rank's part at the top level.
         legacy = ("torch_rng", "cuda_rng", "env", "carry")
-        ranks = state.get("ranks") or [{k: state[k] for k in legacy}]
+        ranks = state["ranks"] if "ranks" in state else [{k: state[k] for k in legacy}]
         saved_world = int(state.get("world_size", 1))
-        if saved_world != self.world_size or len(ranks) != self.world_size:
+        if not ranks:
+            if distributed.is_main():
+                print("portable checkpoint (no env state): envs and RNG streams start fresh")
+        elif saved_world != self.world_size or len(ranks) != self.world_size:
             if distributed.is_main():
                 warnings.warn(
                     f"checkpoint written by {saved_world} process(es), resumed on "
@@ -394,6 +400,7 @@ class ActiveIdTrainer:
                     "rollout carry and RNG streams start fresh",
                     stacklevel=2,
                 )
+        if not ranks or saved_world != self.world_size or len(ranks) != self.world_size:
             seed = distributed.rank_seed(self.cfg.seed + self.iteration)
             torch.manual_seed(seed)
             self.env.set_seed(seed)

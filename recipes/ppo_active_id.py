@@ -110,6 +110,8 @@ def checkpoint(trainer: ActiveIdTrainer, path: Path) -> None:
     state = trainer.state_dict()
     if distributed.is_main():
         save_checkpoint(path, state)
+        if trainer.cfg.checkpoint.portable:
+            save_checkpoint(path.with_name("weights.pt"), trainer.state_dict(env_state=False))
 
 
 if __name__ == "__main__":

@@ -129,3 +129,21 @@ def test_load_cfg_merges_backend_overlay_and_cli() -> None:
     assert load_cfg(CONFIG, []).backend == "mujoco"
     with pytest.raises(ConfigError):
         load_cfg(CONFIG, ["randomization.size_scale=[1.2,0.8]"])
+
+
+def test_portable_checkpoint_resumes_networks_with_fresh_envs(tmp_path: Path) -> None:
+    """A portable checkpoint (no env state) restores networks, optimizer and counters and then
+    continues with fresh envs; it is much smaller than the full checkpoint."""
+    cfg = load_cfg(CONFIG, [*TINY, "collector.total_frames=128"])
+    trainer = ActiveIdTrainer(cfg)
+    trainer.iteration_step()
+    save_checkpoint(tmp_path / "full.pt", trainer.state_dict())
+    save_checkpoint(tmp_path / "weights.pt", trainer.state_dict(env_state=False))
+    assert (tmp_path / "weights.pt").stat().st_size < (tmp_path / "full.pt").stat().st_size
+    resumed = ActiveIdTrainer(cfg)
+    resumed.load_state_dict(load_checkpoint(tmp_path / "weights.pt"))
+    assert resumed.iteration == 1 and resumed.frames == trainer.frames
+    for a, b in zip(trainer.params, resumed.params, strict=True):
+        assert torch.equal(a, b)
+    resumed.iteration_step()
+    assert resumed.iteration == 2
