@@ -128,9 +128,9 @@ class CheckpointCfg:
     """``checkpoint``: every ``every`` iterations and on SIGINT/SIGTERM (atomic writes).
 
     ``checkpoint.pt`` holds everything (networks, optimizer, counters, RNG, env and rollout
-    state) and resumes bit for bit. With ``portable``, a ``weights.pt`` beside it holds only the networks,
-    optimizer and counters: small enough to move a run between machines (e.g. GPU calls); resuming
-    from it starts fresh envs.
+    state) and resumes bit for bit. With ``portable``, a ``weights.pt`` beside it holds only the
+    networks, optimizer and counters: small enough to move a run between machines (e.g. GPU
+    calls); resuming from it starts fresh envs.
     """
 
     every: int = 10
