@@ -48,6 +48,30 @@ from activeid.robots.model import RobotModel
 
 Range = tuple[float, float]
 
+#: Model fields the randomization writes per env (:meth:`EmbodimentSample.model_fields`). Each is
+#: a MuJoCo ``MjModel`` attribute of the same name; a backend stores them with a leading env
+#: dimension ``(N, *mjmodel_shape)``.
+RANDOMIZED_FIELDS: tuple[str, ...] = (
+    "body_pos",
+    "body_mass",
+    "body_inertia",
+    "body_ipos",
+    "jnt_axis",
+    "jnt_range",
+    "jnt_stiffness",
+    "qpos_spring",
+    "dof_damping",
+    "dof_armature",
+    "dof_frictionloss",
+    "geom_size",
+    "geom_pos",
+    "geom_rbound",
+    "geom_aabb",
+    "actuator_gainprm",
+    "actuator_biasprm",
+    "actuator_forcerange",
+)
+
 #: Model constants that ``mj_setConst`` / ``mujoco_warp.set_const`` derive from the randomized
 #: fields (at ``qpos0``). Backends keep them per env; the embodiment pool precomputes them.
 DERIVED_FIELDS: tuple[str, ...] = (
@@ -149,29 +173,7 @@ class EmbodimentSample:
 
         b, j, g = robot.body_ids, robot.joint_ids, robot.geom_ids
         dof, qadr = robot.dof_adr, robot.qpos_adr
-        out = {
-            name: full(name)
-            for name in (
-                "body_pos",
-                "body_mass",
-                "body_inertia",
-                "body_ipos",
-                "jnt_axis",
-                "jnt_range",
-                "jnt_stiffness",
-                "qpos_spring",
-                "dof_damping",
-                "dof_armature",
-                "dof_frictionloss",
-                "geom_size",
-                "geom_pos",
-                "geom_rbound",
-                "geom_aabb",
-                "actuator_gainprm",
-                "actuator_biasprm",
-                "actuator_forcerange",
-            )
-        }
+        out = {name: full(name) for name in RANDOMIZED_FIELDS}
         out["body_pos"][:, b] = self.body_pos
         out["body_mass"][:, b] = self.body_mass
         out["body_inertia"][:, b] = self.body_inertia

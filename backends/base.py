@@ -20,28 +20,9 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-#: Model fields the randomization writes per env. Each maps to a MuJoCo ``MjModel`` attribute of
-#: the same name; a backend stores them with a leading env dimension ``(N, *mjmodel_shape)``.
-RANDOMIZED_FIELDS: tuple[str, ...] = (
-    "body_pos",
-    "body_mass",
-    "body_inertia",
-    "body_ipos",
-    "jnt_axis",
-    "jnt_range",
-    "jnt_stiffness",
-    "qpos_spring",
-    "dof_damping",
-    "dof_armature",
-    "dof_frictionloss",
-    "geom_size",
-    "geom_pos",
-    "geom_rbound",
-    "geom_aabb",
-    "actuator_gainprm",
-    "actuator_biasprm",
-    "actuator_forcerange",
-)
+from activeid.randomization import RANDOMIZED_FIELDS
+
+__all__ = ["RANDOMIZED_FIELDS", "PhysicsBackend"]
 
 
 @runtime_checkable
