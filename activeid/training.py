@@ -99,6 +99,16 @@ def make_networks(cfg: DictConfig) -> tuple[Any, Any, Any]:
     return actor, critic, identifier
 
 
+def compile_networks(actor: Any, critic: Any, identifier: Any) -> None:
+    """``torch.compile`` the networks inside the TorchRL wrappers, in place (``nn.Module.compile``
+    keeps parameter names, so checkpoints are unaffected). The identifier's GRU stays eager
+    (cuDNN); its per-step encoder and heads are compiled."""
+    actor.module[0].module.compile()
+    critic.module.compile()
+    identifier.module[0].module.compile()
+    identifier.module[3].module.compile()
+
+
 def _flat(td: TensorDictBase) -> dict[str, torch.Tensor]:
     return {k: v.cpu() for k, v in td.flatten_keys("/").items()}
 
@@ -141,6 +151,8 @@ class ActiveIdTrainer:
         distributed.broadcast_module(self.actor, self.critic, self.identifier)
         if self.rank > 0:
             torch.manual_seed(distributed.rank_seed(cfg.seed))
+        if cfg.compile:
+            compile_networks(self.actor, self.critic, self.identifier)
         self.env = TransformedEnv(
             self.base_env, Compose(InitTracker(), self.identifier.make_tensordict_primer())
         )
