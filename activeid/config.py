@@ -158,7 +158,7 @@ class ExperimentCfg:
     resume: str = ""
     checkpoint_path: str = ""
     compile: bool = False
-    """``torch.compile`` the networks (URMA actor and critic, the identifier's encoder and heads)."""
+    """``torch.compile`` the networks (URMA actor, critic, the identifier's encoder and heads)."""
     env: EnvSectionCfg = field(default_factory=EnvSectionCfg)
     randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
     policy: PolicyCfg = field(default_factory=PolicyCfg)
