@@ -9,6 +9,7 @@ bash scripts/device_install.sh >/dev/null 2>&1
 O=${OUT:-/tmp/out}; mkdir -p "$O"
 export PYTHONWARNINGS=ignore
 clean() { grep -v "^Module " | grep -v "^Warp\|^   " ; }
+timeout 120 python3 -P -m pytest -m gpu --warp-device cuda -q tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py 2>&1 | clean | tail -8 > "$O/gpu_tests.txt"
 # 1. Env vs physics with and without the embodiment pool (issue 3 target: env >= 0.9 x raw).
 timeout 150 python3 benchmarks/env_throughput.py --backend warp --device cuda --num-envs 4096 16384 --pool-size 0 4096 --steps 40 --repeats 1 2>&1 | clean | tail -30 > "$O/env_throughput_pool.txt"
 # 2. Modules with and without torch.compile (issue 4 table).

@@ -1,0 +1,49 @@
+"""GPU checks of the env on MuJoCo-Warp (on the device: ``pytest -m gpu``; skipped without CUDA)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from activeid.factory import make_env
+
+pytestmark = [
+    pytest.mark.gpu,
+    pytest.mark.warp,
+    pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"),
+]
+
+
+@pytest.mark.parametrize("pool_size", [0, 16])
+def test_env_on_cuda_rollout_is_finite_and_resets(pool_size: int) -> None:
+    """A multi-robot warp env on CUDA steps, resets (fresh or from the pool) and stays finite."""
+    env = make_env(
+        backend="warp",
+        device="cuda",
+        robots=("go2", "g1"),
+        num_envs=8,
+        pool_size=pool_size,
+        episode_length_s=0.2,
+    )
+    td = env.rollout(25, break_when_any_done=False)
+    assert td.device.type == "cuda"
+    assert torch.isfinite(td["next", "obs", "joint_state"]).all()
+    assert td["next", "truncated"].any()  # episodes of 10 steps ended and were reset
+
+
+def test_env_cuda_matches_cpu_warp_first_steps() -> None:
+    """Warp on CUDA and on the CPU device agree on the first control steps (same seed/actions)."""
+    envs = [
+        make_env(backend="warp", device=d, robots=("go2",), num_envs=2) for d in ("cpu", "cuda")
+    ]
+    gen = torch.Generator().manual_seed(0)
+    actions = [torch.rand(2, 12, generator=gen) * 2 - 1 for _ in range(5)]
+    out = []
+    for env in envs:
+        td, traj = env.reset(), []
+        for a in actions:
+            td["action"] = a.to(env.device)
+            td = env.step(td)["next"]
+            traj.append(td["obs", "joint_state"].cpu())
+        out.append(torch.stack(traj))
+    torch.testing.assert_close(out[0], out[1], atol=5e-3, rtol=0)
