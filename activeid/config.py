@@ -225,6 +225,36 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(_one_line(err)) from err
 
 
+def saved_cfg(saved: dict[str, Any], argv: list[str] | None = None) -> DictConfig:
+    """The configuration stored in a checkpoint, on the current schema, plus ``key=value`` items.
+
+    Keys the schema no longer has (a checkpoint from an older version) are dropped with a note
+    instead of failing; new keys take their defaults.
+
+    Raises:
+        ConfigError: For a bad override or an invalid value.
+    """
+    schema = OmegaConf.structured(ExperimentCfg)
+
+    def known(node: Any, data: dict[str, Any], prefix: str) -> dict[str, Any]:
+        out = {}
+        for key, value in data.items():
+            if key not in node:
+                print(f"note: checkpoint config key {prefix}{key} is no longer used; ignored")
+            elif isinstance(value, dict) and OmegaConf.is_dict(node[key]):
+                out[key] = known(node[key], value, f"{prefix}{key}.")
+            else:
+                out[key] = value
+        return out
+
+    try:
+        cfg = OmegaConf.merge(schema, known(schema, saved, ""), OmegaConf.from_dotlist(argv or []))
+    except OmegaConfBaseException as err:
+        raise ConfigError(_one_line(err)) from err
+    validate(cfg)
+    return cfg
+
+
 def load_cfg(yaml_path: str | Path | None, argv: list[str] | None = None) -> DictConfig:
     """Load the recipe configuration: schema <- YAML <- backend overlay <- CLI dotlist.
 

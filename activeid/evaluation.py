@@ -26,7 +26,6 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from activeid import keys
 from activeid.descriptions import GENERAL_SLICES, GENERAL_UNITS, JOINT_SLICES, JOINT_UNITS
@@ -94,25 +93,12 @@ def evaluate_method(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> E
     """Run one method's networks on a fresh held-out env for one episode and record errors."""
     from activeid.modules.identifier import predictions_to_physical
 
-    robots = list(cfg.robots)
-    eval_cfg = cfg.copy()
     env = make_env_from_cfg(
-        _with_envs(cfg, cfg.eval.num_embodiments * len(robots)), seed=cfg.eval.seed
+        _with_envs(cfg, cfg.eval.num_embodiments * len(cfg.robots)), seed=cfg.eval.seed
     )
-    held_out = ActiveIdTrainer.__new__(ActiveIdTrainer)
-    held_out.__dict__.update(trainer.__dict__)
-    del eval_cfg
-    from torchrl.envs import Compose, InitTracker, TransformedEnv
-
-    held_out.base_env = env
-    held_out.env = TransformedEnv(
-        env, Compose(InitTracker(), trainer.identifier.make_tensordict_primer())
-    )
-    held_out.carry = held_out.env.reset()
-    held_out.actions = "policy" if method == "active" else method
-    steps = env.max_episode_steps
-    with set_exploration_type(ExplorationType.RANDOM):
-        traj = held_out.collect(steps)
+    trainer.use_env(env)
+    trainer.actions = "policy" if method == "active" else method
+    traj = trainer.collect(env.max_episode_steps)
     pj, pg = predictions_to_physical(
         traj.get(keys.PRED_JOINT), traj.get(keys.PRED_GENERAL), traj.get(keys.JOINT_MASK)
     )

@@ -153,9 +153,7 @@ class ActiveIdTrainer:
             torch.manual_seed(distributed.rank_seed(cfg.seed))
         if cfg.compile:
             compile_networks(self.actor, self.critic, self.identifier)
-        self.env = TransformedEnv(
-            self.base_env, Compose(InitTracker(), self.identifier.make_tensordict_primer())
-        )
+        self.use_env(self.base_env, reset=False)
         self.actions = actions
         self.policy = TensorDictSequential(self.identifier, self.actor)
         self.ppo_loss = ClipPPOLoss(
@@ -209,6 +207,21 @@ class ActiveIdTrainer:
         raise ValueError(
             f"unknown action source {self.actions!r}; choose policy, hold, random or sine"
         )
+
+    def use_env(self, env: LeggedEnv, reset: bool = True) -> None:
+        """Collect from ``env`` from now on (e.g. held-out embodiments), wrapped with the
+        ``InitTracker`` and the identifier's recurrent-state primer.
+
+        Args:
+            env: The env to collect from.
+            reset: Reset it and start the rollout from there.
+        """
+        self.base_env = env
+        self.env = TransformedEnv(
+            env, Compose(InitTracker(), self.identifier.make_tensordict_primer())
+        )
+        if reset:
+            self.carry = self.env.reset()
 
     @torch.no_grad()
     def collect(self, steps: int) -> TensorDictBase:

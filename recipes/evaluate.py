@@ -14,10 +14,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from omegaconf import OmegaConf
-
 from activeid.checkpoint import load_checkpoint
-from activeid.config import ConfigError, ExperimentCfg, validate
+from activeid.config import ConfigError, saved_cfg
 from activeid.evaluation import METHODS, evaluate_method, train_baseline, write_report
 from activeid.training import ActiveIdTrainer
 
@@ -36,10 +34,7 @@ def main(argv: list[str]) -> int:
         return 2
     try:
         state = load_checkpoint(extra["checkpoint"])
-        cfg = OmegaConf.merge(
-            OmegaConf.structured(ExperimentCfg), state["config"], OmegaConf.from_dotlist(rest)
-        )
-        validate(cfg)
+        cfg = saved_cfg(state["config"], rest)
     except (ConfigError, FileNotFoundError, Exception) as err:  # one line, no traceback wall
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2
