@@ -147,3 +147,34 @@ def test_portable_checkpoint_resumes_networks_with_fresh_envs(tmp_path: Path) ->
         assert torch.equal(a, b)
     resumed.iteration_step()
     assert resumed.iteration == 2
+
+
+def test_recipe_sigterm_writes_checkpoint_and_exits_cleanly(tmp_path: Path) -> None:
+    """SIGTERM mid-run: the recipe finishes its iteration, writes a checkpoint and exits 0."""
+    import signal
+    import time
+
+    args = [
+        *TINY,
+        "collector.total_frames=100000",
+        f"logger.log_dir={tmp_path}",
+        "logger.exp_name=sig",
+        "checkpoint.every=1000",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, str(RECIPE), *args],
+        cwd=ROOT,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    scalars = tmp_path / "sig" / "scalars"
+    deadline = time.time() + 300
+    while not any(scalars.glob("mse_joint*.csv")) and time.time() < deadline:  # one iteration done
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-2000:]
+    assert "SIGTERM" in out
+    state = load_checkpoint(tmp_path / "sig" / "checkpoint.pt")
+    assert 1 <= state["iteration"] < state["config"]["collector"]["total_frames"] // 32
