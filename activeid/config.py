@@ -186,6 +186,14 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(
             f"backend={cfg.backend!r} is not valid; choose one of: {', '.join(BACKENDS)}"
         )
+    if str(cfg.device).startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                f"device={cfg.device} but CUDA is not available here; pass device=cpu "
+                "(backend=warp then runs on warp's CPU device, slowly)"
+            )
     if not cfg.robots:
         raise ConfigError("robots must name at least one robot")
     for r in cfg.robots:

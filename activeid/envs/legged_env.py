@@ -111,6 +111,12 @@ class LeggedEnv(EnvBase):
         from activeid.backends import get_backend
 
         cfg = cfg or EnvCfg()
+        if torch.device(device).type == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError(
+                f"device={device!r} was asked for but CUDA is not available (torch "
+                f"{torch.__version__}); use device='cpu' (backend='warp' also runs on warp's "
+                "CPU device)"
+            )
         robots = list(cfg.robots)
         if not robots:
             raise ValueError("env.robots must name at least one robot")

@@ -118,15 +118,19 @@ def test_recipe_config_errors_exit_nonzero_with_one_line(arg: str, message: str)
 
 
 def test_load_cfg_merges_backend_overlay_and_cli() -> None:
-    """backend=warp merges the paper-scale overlay; CLI items override both."""
-    cfg = load_cfg(CONFIG, ["backend=warp", "loss.clip_epsilon=0.2"])
+    """backend=warp merges the paper-scale overlay (device cuda); CLI items override both."""
+    cfg = load_cfg(CONFIG, ["backend=warp", "loss.clip_epsilon=0.2", "device=cpu"])
     assert (
         cfg.env.num_envs == 4096
         and cfg.collector.rollout_steps == 128
         and cfg.loss.num_minibatches == 16
+        and cfg.env.pool_size == 4096
     )
-    assert cfg.loss.clip_epsilon == 0.2 and cfg.device == "cuda"
+    assert cfg.loss.clip_epsilon == 0.2 and cfg.device == "cpu"
     assert load_cfg(CONFIG, []).backend == "mujoco"
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="CUDA is not available"):
+            load_cfg(CONFIG, ["backend=warp"])  # the overlay asks for cuda
     with pytest.raises(ConfigError):
         load_cfg(CONFIG, ["randomization.size_scale=[1.2,0.8]"])
 
