@@ -126,61 +126,58 @@ class GroundTruth:
         self._nominal_axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
 
     def _frames(self, sample: EmbodimentSample) -> dict[str, np.ndarray]:
-        """Batched (numpy, over all N) joint placements, joint inertias and body frames.
+        """Batched (torch, over all N) joint placements, joint inertias and body frames.
 
         A randomized hinge axis is realised by rotating the joint frame (``tilt``: the rotation
         taking the nominal axis onto the sampled one), so that each Pinocchio joint keeps its
         nominal axis and no joint model is replaced per sample.
         """
         robot = self.robot
-        n, nb, nj = sample.batch_size[0], robot.num_bodies, robot.num_joints
-        body_pos = sample.body_pos.numpy()
-        mass = sample.body_mass.numpy()
-        ipos = sample.body_ipos.numpy()
-        inertia = sample.body_inertia.numpy()
-        tilt = _rotation_between(self._nominal_axis, sample.jnt_axis.numpy())  # (N, J, 3, 3)
-        frame_r = np.empty((n, nb, 3, 3))
-        frame_p = np.empty((n, nb, 3))
-        frame_r[:, 0], frame_p[:, 0] = np.eye(3), 0.0
-        place_r = np.empty((n, nj, 3, 3))
-        place_p = np.empty((n, nj, 3))
+        nb = robot.num_bodies
+        body_rot = torch.from_numpy(self._body_rot)
+        jnt_pos = torch.from_numpy(self._jnt_pos)
+        tilt = torch.from_numpy(_rotation_between(self._nominal_axis, sample.jnt_axis.numpy()))
+        eye = torch.eye(3, dtype=torch.float64).expand(sample.batch_size[0], 3, 3)
+        frame_r, frame_p = [eye], [torch.zeros_like(eye[..., 0])]
+        place_r, place_p = [None] * robot.num_joints, [None] * robot.num_joints
         for b in range(1, nb):
             parent = int(robot.body_parent[b])
-            r = frame_r[:, parent] @ self._body_rot[b]
-            p = np.einsum("nij,nj->ni", frame_r[:, parent], body_pos[:, b]) + frame_p[:, parent]
+            r = frame_r[parent] @ body_rot[b]
+            p = (frame_r[parent] @ sample.body_pos[:, b, :, None])[..., 0] + frame_p[parent]
             k = int(self.body_hinge[b])
             if k >= 0:
-                anchor = self._jnt_pos[k]
-                place_r[:, k] = r @ tilt[:, k]
-                place_p[:, k] = p + r @ anchor
-                frame_r[:, b] = np.swapaxes(tilt[:, k], -1, -2)
-                frame_p[:, b] = -np.einsum("nij,j->ni", frame_r[:, b], anchor)
+                place_r[k] = r @ tilt[:, k]
+                place_p[k] = p + r @ jnt_pos[k]
+                frame_r.append(tilt[:, k].transpose(-1, -2))
+                frame_p.append(-(frame_r[-1] @ jnt_pos[k]))
             else:
-                frame_r[:, b], frame_p[:, b] = r, p
+                frame_r.append(r)
+                frame_p.append(p)
+        fr, fp = torch.stack(frame_r, 1), torch.stack(frame_p, 1)  # (N, B, 3, 3), (N, B, 3)
         # Dynamic parameters [m, m c, I_origin (xx, xy, yy, xz, yz, zz)] are linear, so the bodies
         # welded to one joint simply add up.
-        rot = frame_r @ self._iquat_rot  # (N, B, 3, 3)
-        i_com = rot @ (inertia[..., :, None] * np.swapaxes(rot, -1, -2))
-        c = np.einsum("nbij,nbj->nbi", frame_r, ipos) + frame_p
+        rot = fr @ torch.from_numpy(self._iquat_rot)
+        i_com = (rot * sample.body_inertia[..., None, :]) @ rot.transpose(-1, -2)
+        c = (fr @ sample.body_ipos[..., None])[..., 0] + fp
+        mass = sample.body_mass
         i_origin = i_com + mass[..., None, None] * (
-            (c * c).sum(-1)[..., None, None] * np.eye(3) - c[..., :, None] * c[..., None, :]
+            (c * c).sum(-1)[..., None, None] * torch.eye(3, dtype=torch.float64)
+            - c[..., :, None] * c[..., None, :]
         )
-        body_params = np.concatenate(
-            [
-                mass[..., None],
-                mass[..., None] * c,
-                i_origin[..., [0, 0, 1, 0, 1, 2], [0, 1, 1, 2, 2, 2]],
-            ],
-            axis=-1,
+        rows, cols = [0, 0, 1, 0, 1, 2], [0, 1, 1, 2, 2, 2]
+        body_params = torch.cat(
+            [mass[..., None], mass[..., None] * c, i_origin[..., rows, cols]], -1
         )
-        joint_params = np.zeros((n, self.model.njoints, 10))
-        np.add.at(joint_params, (slice(None), self.body_joint), body_params)
+        joint_params = torch.zeros(
+            body_params.shape[0], self.model.njoints, 10, dtype=torch.float64
+        )
+        joint_params.index_add_(1, torch.from_numpy(self.body_joint), body_params)
         return {
-            "place_r": place_r,
-            "place_p": place_p,
-            "params": joint_params,
-            "frame_r": frame_r,
-            "frame_p": frame_p,
+            "place_r": torch.stack(place_r, 1).numpy(),
+            "place_p": torch.stack(place_p, 1).numpy(),
+            "params": joint_params.numpy(),
+            "frame_r": fr.numpy(),
+            "frame_p": fp.numpy(),
         }
 
     def compute(self, sample: EmbodimentSample) -> TensorDict:

@@ -4,9 +4,9 @@ Stages (each timed over a batch of ``--num`` embodiments and reported per embodi
 
 * ``sample``: :meth:`EmbodimentSampler.sample` (torch, batched);
 * ``model_fields``: :meth:`EmbodimentSample.model_fields` (torch, batched);
-* ``apply`` = ``write`` + ``set_const``: :func:`write_model_fields` into each env's own ``MjModel``
-  (per-env torch rows, as the CPU backend's ``write_fields`` passes them), then ``mj_setConst``
-  (a Python loop over envs);
+* ``apply`` = ``write`` + ``set_const``: the CPU backend's ``write_fields`` (one torch -> numpy
+  conversion per batch, then :func:`write_model_fields` into each env's own ``MjModel``), then
+  ``mj_setConst`` (a Python loop over envs);
 * ``ground_truth``: :meth:`GroundTruth.compute` (Pinocchio, a loop over embodiments);
 * ``describe``: :func:`activeid.descriptions.describe` (torch, batched).
 
@@ -16,15 +16,12 @@ Usage::
 
 The tables are markdown, in CPU time of this (single-threaded) process and in wall-clock time;
 the best of ``--repeat`` runs is reported for each stage. On a shared machine the CPU time is the
-fairer figure (wall-clock time also counts the time other processes held the cores). The last
-column, not part of the total, is ``write`` done from numpy arrays converted once per batch (what
-the backend could do instead of converting every env's rows from torch).
+fairer figure (wall-clock time also counts the time other processes held the cores).
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import cProfile
 import os
 import platform
@@ -36,9 +33,10 @@ from typing import Any
 import mujoco
 import torch
 
+from activeid.backends.mujoco_cpu import MujocoCpuBackend
 from activeid.descriptions import describe
 from activeid.ground_truth import GroundTruth
-from activeid.randomization import EmbodimentSampler, write_model_fields
+from activeid.randomization import EmbodimentSampler
 from activeid.robots import ROBOT_NAMES, get_robot
 from activeid.robots.model import RobotModel, load_robot_model
 
@@ -53,25 +51,13 @@ def _timed(fn: Callable[[], Any]) -> tuple[tuple[float, float], Any]:
     return (time.perf_counter() - t, time.process_time() - c), out
 
 
-def _write(models: list[mujoco.MjModel], fields: dict[str, torch.Tensor]) -> None:
-    """The write half of ``MujocoCpuBackend.write_fields`` for every env."""
-    for k, m in enumerate(models):
-        write_model_fields(
-            {name: getattr(m, name) for name in fields}, {n: v[k] for n, v in fields.items()}
-        )
+def _write(backend: MujocoCpuBackend, fields: dict[str, torch.Tensor]) -> None:
+    backend.write_fields(fields, recompute=False)
 
 
 def _set_const(models: list[mujoco.MjModel], datas: list[mujoco.MjData]) -> None:
     for m, d in zip(models, datas, strict=True):
         mujoco.mj_setConst(m, d)
-
-
-def _write_numpy(models: list[mujoco.MjModel], fields: dict[str, torch.Tensor]) -> None:
-    """Alternative write: one torch -> numpy conversion per batch, then plain numpy copies."""
-    arrays = {n: v.detach().cpu().numpy() for n, v in fields.items()}
-    for k, m in enumerate(models):
-        for name, value in arrays.items():
-            getattr(m, name)[...] = value[k]
 
 
 def bench_robot(
@@ -80,21 +66,20 @@ def bench_robot(
     """(wall, cpu) seconds per embodiment of each stage (best of ``repeat``) for one robot."""
     sampler = EmbodimentSampler(robot)
     gt = GroundTruth(robot)
-    models = [copy.copy(robot.mjmodel) for _ in range(num)]
-    datas = [mujoco.MjData(m) for m in models]
+    backend = MujocoCpuBackend(robot.mjmodel, num)
+    models, datas = backend.models, backend.datas
     best: dict[str, tuple[float, float]] = {}
     for r in range(repeat):
         gen = torch.Generator().manual_seed(r)
         times: dict[str, tuple[float, float]] = {}
         times["sample"], sample = _timed(lambda gen=gen: sampler.sample(num, gen))
         times["model_fields"], fields = _timed(lambda sample=sample: sample.model_fields(robot))
-        times["write"], _ = _timed(lambda fields=fields: _write(models, fields))
+        times["write"], _ = _timed(lambda fields=fields: _write(backend, fields))
         times["set_const"], _ = _timed(lambda: _set_const(models, datas))
         times["ground_truth"], truth = _timed(lambda sample=sample: gt.compute(sample))
         times["describe"], _ = _timed(
             lambda sample=sample, truth=truth: describe(robot, sample, truth)
         )
-        times["write_numpy"], _ = _timed(lambda fields=fields: _write_numpy(models, fields))
         for k, (wall, cpu) in times.items():
             old = best.get(k, (float("inf"), float("inf")))
             best[k] = (min(old[0], wall / num), min(old[1], cpu / num))
@@ -102,7 +87,7 @@ def bench_robot(
         sample = sampler.sample(num, torch.Generator().manual_seed(0))
         fields = sample.model_fields(robot)
         for stage, fn in (
-            ("write", lambda: _write(models, fields)),
+            ("write", lambda: _write(backend, fields)),
             ("ground_truth", lambda: gt.compute(sample)),
         ):
             prof = cProfile.Profile()
@@ -147,16 +132,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     for col, title in ((1, "CPU time"), (0, "wall-clock time")):
         print(f"{title}, microseconds per embodiment:\n")
-        print("| robot | J | " + " | ".join(STAGES) + " | **total** | write from numpy (alt.) |")
-        print("|---|---:|" + "---:|" * (len(STAGES) + 2))
+        print("| robot | J | " + " | ".join(STAGES) + " | **total** |")
+        print("|---|---:|" + "---:|" * (len(STAGES) + 1))
         for robot, t in rows:
             total = sum(t[s][col] for s in STAGES) * 1e6
             cells = " | ".join(f"{t[s][col] * 1e6:.1f}" for s in STAGES)
             flag = "" if total <= TARGET_US else " (over)"
-            print(
-                f"| {robot.name} | {robot.num_joints} | {cells} | **{total:.1f}**{flag} | "
-                f"{t['write_numpy'][col] * 1e6:.1f} |"
-            )
+            print(f"| {robot.name} | {robot.num_joints} | {cells} | **{total:.1f}**{flag} |")
         print()
     print(f"\nTarget: {TARGET_US:.0f} us per embodiment in total.")
     return 0
