@@ -19,6 +19,7 @@ outside the env (:mod:`activeid.modules`). Keys and shapes: :mod:`activeid.keys`
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -195,6 +196,12 @@ class LeggedEnv(EnvBase):
         for b in self.blocks:
             jr = b.model.num_joints
             self.nominal_max_torque[b.rows, :jr] = b.model.nominal["max_torque"].to(dev, f32)
+        # Per-env fall thresholds of each env's robot.
+        self.min_height_fraction = torch.zeros(n, dtype=f32, device=dev)
+        self.min_up_z = torch.zeros(n, dtype=f32, device=dev)
+        for b in self.blocks:
+            self.min_height_fraction[b.rows] = b.model.spec.min_height_fraction
+            self.min_up_z[b.rows] = math.cos(b.model.spec.max_tilt)
 
     def _make_specs(self) -> None:
         n, j, dev = self.num_envs, self.max_joints, self.device
@@ -474,12 +481,7 @@ class LeggedEnv(EnvBase):
         exploded = exploded | (qd.abs().amax(-1) > self.cfg.max_joint_velocity)
         exploded = exploded & ~overflow
         height, up_z = trunk_height_and_up(root)
-        fell = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
-        for b in self.blocks:
-            spec = b.model.spec
-            fell[b.rows] = (
-                height[b.rows] < spec.min_height_fraction * self.spawn_height[b.rows]
-            ) | (up_z[b.rows] < torch.cos(torch.tensor(spec.max_tilt)))
+        fell = (height < self.min_height_fraction * self.spawn_height) | (up_z < self.min_up_z)
         terminated = (fell | exploded | overflow)[:, None]
         truncated = (self.step_count >= self.max_episode_steps) & ~terminated
         out = self._observe(exploded[:, None].long(), overflow[:, None].long(), gathered)
