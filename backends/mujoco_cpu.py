@@ -23,15 +23,16 @@ import torch
 from activeid.backends.base import RANDOMIZED_FIELDS
 from activeid.randomization import DERIVED_FIELDS, write_model_fields
 
-_BAD_STATE_WARNINGS = (
-    mujoco.mjtWarning.mjWARN_BADQPOS,
-    mujoco.mjtWarning.mjWARN_BADQVEL,
-    mujoco.mjtWarning.mjWARN_BADQACC,
-)
+_BAD_STATE_WARNINGS = [
+    int(mujoco.mjtWarning.mjWARN_BADQPOS),
+    int(mujoco.mjtWarning.mjWARN_BADQVEL),
+    int(mujoco.mjtWarning.mjWARN_BADQACC),
+]
 
 
 def _bad_state_count(d: mujoco.MjData) -> int:
-    return sum(d.warning[int(w)].number for w in _BAD_STATE_WARNINGS)
+    # One read of the counters array (per-warning struct access costs a Python call each).
+    return int(d.warning.number[_BAD_STATE_WARNINGS].sum())
 
 
 class MujocoCpuBackend:
