@@ -35,22 +35,45 @@ from activeid.randomization import (
 from activeid.robots.model import RobotModel
 
 
+def embodiment_targets(
+    robot: RobotModel, sample: EmbodimentSample, truth: GroundTruth
+) -> dict[str, torch.Tensor]:
+    """What the env keeps per embodiment of ``sample`` besides model fields: descriptions, ground
+    truth and actuation parameters, float64 on the CPU.
+
+    Keys: ``joint_phys``, ``joint_norm`` ``(N, J, Dj)``; ``general_phys``, ``general_norm``
+    ``(N, Dg)``; ``total_mass (N, 1)``, ``com (N, 3)``, ``inertia (N, 3, 3)``; ``q_nominal``,
+    ``max_torque``, ``max_velocity`` ``(N, J)``; ``jnt_range (N, J, 2)``; ``action_scale``,
+    ``spawn_height`` ``(N,)``.
+    """
+    gt = truth.compute(sample)
+    desc = describe(robot, sample, gt)
+    return {
+        "joint_phys": desc.joint,
+        "joint_norm": JOINT_NORMALIZER.normalize(desc.joint),
+        "general_phys": desc.general,
+        "general_norm": GENERAL_NORMALIZER.normalize(desc.general),
+        "total_mass": gt["total_mass"],
+        "com": gt["com"],
+        "inertia": gt["inertia"],
+        "q_nominal": sample.nominal_position,
+        "max_torque": sample.max_torque,
+        "max_velocity": sample.max_velocity,
+        "jnt_range": sample.jnt_range,
+        "action_scale": sample.action_scale,
+        "spawn_height": desc.spawn_height,
+    }
+
+
 def embodiment_entries(
     robot: RobotModel,
     sample: EmbodimentSample,
     truth: GroundTruth,
     scratch: mujoco.MjModel | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Everything a reset writes for each embodiment of ``sample``: model fields (with derived
-    constants), descriptions, ground truth and actuation parameters, float64 on the CPU.
-
-    Keys: ``field.<mujoco name>`` ``(N, *shape)``; ``joint_phys``, ``joint_norm`` ``(N, J, Dj)``;
-    ``general_phys``, ``general_norm`` ``(N, Dg)``; ``total_mass (N, 1)``, ``com (N, 3)``,
-    ``inertia (N, 3, 3)``; ``q_nominal``, ``max_torque``, ``max_velocity`` ``(N, J)``;
-    ``jnt_range (N, J, 2)``; ``action_scale``, ``spawn_height`` ``(N,)``.
-    """
-    gt = truth.compute(sample)
-    desc = describe(robot, sample, gt)
+    """Everything a reset writes for each embodiment of ``sample``: the
+    :func:`embodiment_targets` plus the model fields (with derived constants) under
+    ``field.<mujoco name>`` ``(N, *shape)``, float64 on the CPU."""
     fields = sample.model_fields(robot)
     m = scratch if scratch is not None else copy.copy(robot.mjmodel)
     d = mujoco.MjData(m)
@@ -65,23 +88,7 @@ def embodiment_entries(
             derived[name][i] = getattr(m, name)
     out = {f"field.{k}": v for k, v in fields.items()}
     out.update({f"field.{k}": torch.from_numpy(v) for k, v in derived.items()})
-    out.update(
-        {
-            "joint_phys": desc.joint,
-            "joint_norm": JOINT_NORMALIZER.normalize(desc.joint),
-            "general_phys": desc.general,
-            "general_norm": GENERAL_NORMALIZER.normalize(desc.general),
-            "total_mass": gt["total_mass"],
-            "com": gt["com"],
-            "inertia": gt["inertia"],
-            "q_nominal": sample.nominal_position,
-            "max_torque": sample.max_torque,
-            "max_velocity": sample.max_velocity,
-            "jnt_range": sample.jnt_range,
-            "action_scale": sample.action_scale,
-            "spawn_height": desc.spawn_height,
-        }
-    )
+    out.update(embodiment_targets(robot, sample, truth))
     return out
 
 

@@ -39,7 +39,7 @@ from activeid.descriptions import (
 )
 from activeid.envs.observations import general_state, joint_state, trunk_height_and_up
 from activeid.ground_truth import GroundTruth
-from activeid.pool import EmbodimentPool
+from activeid.pool import EmbodimentPool, embodiment_targets
 from activeid.randomization import EmbodimentSampler, RandomizationCfg
 from activeid.robots import get_robot
 from activeid.robots.builder import CONTROL_DT, SUBSTEPS
@@ -283,52 +283,94 @@ class LeggedEnv(EnvBase):
                 b.pool.refresh(count, self.rng)
 
     # ----------------------------------------------------------------------------------- reset
+    #: Entry of :func:`activeid.pool.embodiment_targets` -> env buffer (joint-wise buffers are
+    #: padded: the robot's joints are the first ``J_r`` columns).
+    _TARGET_BUFFERS: tuple[tuple[str, str, bool], ...] = (
+        ("joint_phys", "true_joint_phys", True),
+        ("general_phys", "true_general_phys", False),
+        ("joint_norm", "true_joint_norm", True),
+        ("general_norm", "true_general_norm", False),
+        ("total_mass", "gt_total_mass", False),
+        ("com", "gt_com", False),
+        ("inertia", "gt_inertia", False),
+        ("q_nominal", "q_nominal", True),
+        ("action_scale", "action_scale", False),
+        ("max_torque", "max_torque", True),
+        ("max_velocity", "max_velocity", True),
+        ("spawn_height", "spawn_height", False),
+    )
+
+    def _store_targets(
+        self,
+        block: _RobotBlock,
+        e: dict[str, torch.Tensor],
+        local: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+    ) -> None:
+        """Write embodiment targets into the env buffers of ``block``: rows ``local`` (``e`` holds
+        those rows), or the rows where ``mask`` is set (``e`` is full-block; ``torch.where``)."""
+        rows, jr = block.rows, block.model.num_joints
+        for key, name, joint_wise in self._TARGET_BUFFERS:
+            buf = getattr(self, name)
+            value = e[key].to(self.device, buf.dtype)
+            if local is not None:
+                index = local.to(self.device) + rows.start
+                buf[(index, slice(0, jr)) if joint_wise else index] = value
+            else:
+                view = buf[rows, :jr] if joint_wise else buf[rows]
+                m = mask.view(-1, *([1] * (value.dim() - 1)))
+                view.copy_(torch.where(m, value, view))
+
+    def _place_at_nominal(
+        self,
+        block: _RobotBlock,
+        mask: torch.Tensor,
+        ids: torch.Tensor,
+        q_joint: torch.Tensor,
+        jnt_range: torch.Tensor,
+        spawn_height: torch.Tensor,
+        generator: torch.Generator,
+    ) -> None:
+        """Reset the ``mask`` rows of ``block``'s simulator to the nominal pose (joints ``q_joint``
+        plus optional noise, clipped to ``jnt_range``) with the trunk just above the floor; the
+        values are given for rows ``ids``."""
+        sim = block.backend
+        if self.cfg.init_joint_noise > 0:
+            noise = torch.rand(
+                q_joint.shape, generator=generator, dtype=q_joint.dtype, device=q_joint.device
+            )
+            q_joint = torch.minimum(
+                torch.maximum(
+                    q_joint + (2 * noise - 1) * self.cfg.init_joint_noise, jnt_range[..., 0]
+                ),
+                jnt_range[..., 1],
+            )
+        qpos = torch.zeros(sim.num_envs, sim.nq, dtype=sim.dtype, device=sim.device)
+        ids = ids.to(sim.device)
+        qpos[ids, 2] = (spawn_height + 0.005).to(sim.device, sim.dtype)
+        qpos[ids, 3] = 1.0
+        qadr = torch.as_tensor(block.model.qpos_adr, device=sim.device)
+        qpos[ids[:, None], qadr] = q_joint.to(sim.device, sim.dtype)
+        qvel = torch.zeros(sim.num_envs, sim.nv, dtype=sim.dtype, device=sim.device)
+        sim.reset(mask.to(sim.device), qpos, qvel)
+
     def _resample(self, block: _RobotBlock, local: torch.Tensor) -> None:
         """Draw new embodiments for the block's ``local`` rows and place them at the nominal
         pose."""
         if local.numel() == 0:
             return
-        dev, f32 = self.device, torch.float32
         sample = block.sampler.sample(local.numel(), self.rng)
-        truth = block.truth.compute(sample)
-        desc = describe(block.model, sample, truth)
-        block.backend.write_fields(
-            sample.model_fields(block.model), env_ids=local.to(block.backend.device), recompute=True
-        )
-        rows = local.to(dev) + block.rows.start
-        jr = block.model.num_joints
-        self.true_joint_phys[rows, :jr] = desc.joint.to(dev, f32)
-        self.true_general_phys[rows] = desc.general.to(dev, f32)
-        self.true_joint_norm[rows, :jr] = JOINT_NORMALIZER.normalize(desc.joint).to(dev, f32)
-        self.true_general_norm[rows] = GENERAL_NORMALIZER.normalize(desc.general).to(dev, f32)
-        self.gt_total_mass[rows] = truth["total_mass"].to(dev, f32)
-        self.gt_com[rows] = truth["com"].to(dev, f32)
-        self.gt_inertia[rows] = truth["inertia"].to(dev, f32)
-        self.q_nominal[rows, :jr] = sample.nominal_position.to(dev, f32)
-        self.action_scale[rows] = sample.action_scale.to(dev, f32)
-        self.max_torque[rows, :jr] = sample.max_torque.to(dev, f32)
-        self.max_velocity[rows, :jr] = sample.max_velocity.to(dev, f32)
-        self.spawn_height[rows] = desc.spawn_height.to(dev, f32)
-
+        e = embodiment_targets(block.model, sample, block.truth)
         sim = block.backend
-        qpos = torch.zeros(sim.num_envs, sim.nq, dtype=sim.dtype, device=sim.device)
-        qvel = torch.zeros(sim.num_envs, sim.nv, dtype=sim.dtype, device=sim.device)
-        q_joint = sample.nominal_position.clone()
-        if self.cfg.init_joint_noise > 0:
-            noise = (
-                2 * torch.rand(q_joint.shape, generator=self.rng, dtype=torch.float64) - 1
-            ) * self.cfg.init_joint_noise
-            lo, hi = sample.jnt_range.unbind(-1)
-            q_joint = torch.minimum(torch.maximum(q_joint + noise, lo), hi)
-        ids = local.to(sim.device)
-        qpos[ids, 2] = (desc.spawn_height + 0.005).to(sim.device, sim.dtype)
-        qpos[ids, 3] = 1.0
-        qpos[ids[:, None], torch.as_tensor(block.model.qpos_adr, device=sim.device)] = q_joint.to(
-            sim.device, sim.dtype
+        sim.write_fields(
+            sample.model_fields(block.model), env_ids=local.to(sim.device), recompute=True
         )
+        self._store_targets(block, e, local=local)
         mask = torch.zeros(sim.num_envs, dtype=torch.bool, device=sim.device)
-        mask[ids] = True
-        sim.reset(mask, qpos, qvel)
+        mask[local.to(sim.device)] = True
+        self._place_at_nominal(
+            block, mask, local, e["q_nominal"], e["jnt_range"], e["spawn_height"], self.rng
+        )
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: object) -> TensorDictBase:
         if tensordict is not None and "_reset" in tensordict.keys():
@@ -342,47 +384,22 @@ class LeggedEnv(EnvBase):
     def _reset_from_pool(self, block: _RobotBlock, mask: torch.Tensor) -> None:
         """Give the masked rows of ``block`` (``mask``: ``(n_r,)`` bool) pool embodiments and put
         them at their nominal pose: full-batch gathers and ``torch.where``, no host sync."""
-        pool, rows, jr = block.pool, block.rows, block.model.num_joints
-        n_r = rows.stop - rows.start
+        pool, n_r = block.pool, block.rows.stop - block.rows.start
         e = pool.gather(
             torch.randint(pool.size, (n_r,), generator=self.device_rng, device=self.device)
         )
-
-        def put(buf: torch.Tensor, value: torch.Tensor) -> None:
-            m = mask.view(-1, *([1] * (value.dim() - 1)))
-            buf.copy_(torch.where(m, value.to(buf.dtype), buf))
-
-        put(self.true_joint_phys[rows, :jr], e["joint_phys"])
-        put(self.true_general_phys[rows], e["general_phys"])
-        put(self.true_joint_norm[rows, :jr], e["joint_norm"])
-        put(self.true_general_norm[rows], e["general_norm"])
-        put(self.gt_total_mass[rows], e["total_mass"])
-        put(self.gt_com[rows], e["com"])
-        put(self.gt_inertia[rows], e["inertia"])
-        put(self.q_nominal[rows, :jr], e["q_nominal"])
-        put(self.action_scale[rows], e["action_scale"])
-        put(self.max_torque[rows, :jr], e["max_torque"])
-        put(self.max_velocity[rows, :jr], e["max_velocity"])
-        put(self.spawn_height[rows], e["spawn_height"])
-        sim = block.backend
-        sim_mask = mask.to(sim.device)
+        self._store_targets(block, e, mask=mask)
         fields = {k.removeprefix("field."): v for k, v in e.items() if k.startswith("field.")}
-        sim.write_fields(fields, mask=sim_mask, recompute=False)
-        q_joint = e["q_nominal"]
-        if self.cfg.init_joint_noise > 0:
-            noise = (
-                2 * torch.rand(q_joint.shape, generator=self.device_rng, device=self.device) - 1
-            ) * self.cfg.init_joint_noise
-            q_joint = torch.minimum(
-                torch.maximum(q_joint + noise, e["jnt_range"][..., 0]), e["jnt_range"][..., 1]
-            )
-        qpos = torch.zeros(n_r, sim.nq, dtype=sim.dtype, device=sim.device)
-        qpos[:, 2] = (e["spawn_height"] + 0.005).to(sim.device, sim.dtype)
-        qpos[:, 3] = 1.0
-        qpos[:, torch.as_tensor(block.model.qpos_adr, device=sim.device)] = q_joint.to(
-            sim.device, sim.dtype
+        block.backend.write_fields(fields, mask=mask.to(block.backend.device), recompute=False)
+        self._place_at_nominal(
+            block,
+            mask,
+            torch.arange(n_r, device=self.device),
+            e["q_nominal"],
+            e["jnt_range"],
+            e["spawn_height"],
+            self.device_rng,
         )
-        sim.reset(sim_mask, qpos, torch.zeros(n_r, sim.nv, dtype=sim.dtype, device=sim.device))
 
     def _reset_rows(self, mask: torch.Tensor) -> None:
         for b in self.blocks:
