@@ -305,7 +305,6 @@ class ActiveIdTrainer:
     def robot_errors(self, batch: TensorDictBase) -> dict[str, float]:
         """Mean absolute identification error per robot and field (physical units), from the
         estimates after o_{t+1} over the batch."""
-        from activeid.modules import identification_errors  # noqa: F401  (keeps module import lazy)
         from activeid.modules.identifier import predictions_to_physical
 
         nxt = batch.get("next")

@@ -22,12 +22,16 @@ def quat_rotate_inverse(quat: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return v - w * t + torch.cross(xyz, t, dim=-1)
 
 
+def trunk_quat(root: torch.Tensor) -> torch.Tensor:
+    """Unit trunk quaternions ``(N, 4)`` (wxyz) from free-joint positions ``root (N, 7)``."""
+    return root[:, 3:7] / root[:, 3:7].norm(dim=-1, keepdim=True).clamp_min(1e-9)
+
+
 def trunk_height_and_up(root: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Trunk height ``(N,)`` (m) and the world-z component of its z axis ``(N,)`` (1 = upright)."""
-    quat = root[:, 3:7] / root[:, 3:7].norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    w, x, y = quat[:, 0], quat[:, 1], quat[:, 2]
+    quat = trunk_quat(root)
+    x, y = quat[:, 1], quat[:, 2]
     up_z = 1.0 - 2.0 * (x * x + y * y)
-    del w
     return root[:, 2], up_z
 
 
@@ -48,7 +52,7 @@ def joint_state(
 def general_state(root: torch.Tensor, root_vel: torch.Tensor) -> torch.Tensor:
     """General proprioception ``(N, 6)``: trunk angular velocity (trunk frame) / 5, projected
     gravity (trunk frame)."""
-    quat = root[:, 3:7] / root[:, 3:7].norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    quat = trunk_quat(root)
     gravity = torch.zeros_like(root[:, :3])
     gravity[:, 2] = -1.0
     return torch.cat(
