@@ -16,6 +16,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from activeid.envs.legged_env import EnvOptions
 from activeid.randomization import RandomizationCfg
 
 BACKENDS = ("mujoco", "warp")
@@ -26,20 +27,14 @@ class ConfigError(ValueError):
 
 
 @dataclass
-class EnvSectionCfg:
-    """``env``: the environment (mirrors :class:`activeid.envs.EnvCfg`)."""
+class EnvSectionCfg(EnvOptions):
+    """``env``: the environment's options (:class:`activeid.envs.legged_env.EnvOptions`)."""
 
     num_envs: int = 8
     """The TOTAL number of envs over all processes. Under ``torchrun --nproc_per_node=P`` each
     process runs ``num_envs / P`` of them (it must divide, and leave every process at least one env
     per robot), so an iteration collects ``num_envs x collector.rollout_steps`` frames and
     ``collector.total_frames`` means the same at any process count (:mod:`activeid.distributed`)."""
-    episode_length_s: float = 20.0
-    alive_reward: float = 0.0
-    init_joint_noise: float = 0.0
-    max_joint_velocity: float = 1000.0
-    pool_size: int = 0
-    pool_refresh: int = 0
 
 
 @dataclass

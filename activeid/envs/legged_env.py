@@ -47,12 +47,11 @@ from activeid.robots.model import RobotModel, load_robot_model
 
 
 @dataclass
-class EnvCfg:
-    """Configuration of :class:`LeggedEnv` (the recipe's ``env`` section mirrors it).
+class EnvOptions:
+    """The env's scalar options (the recipe's ``env`` section is this dataclass).
 
     Attributes:
-        num_envs: Total number of envs N, split among ``robots``.
-        robots: Registered robot names or MJCF paths.
+        num_envs: Total number of envs N, split among the robots.
         episode_length_s: Episode length before truncation (s); 20 s = 1000 control steps.
         alive_reward: Reward per step while not terminated (0: the env gives no reward).
         init_joint_noise: Uniform noise (rad) added to the nominal joint positions at reset.
@@ -62,17 +61,28 @@ class EnvCfg:
             0: sample every reset's embodiment afresh (exact, CPU-bound; the default).
         pool_refresh: Pool entries replaced by fresh samples per :meth:`LeggedEnv.refresh_pools`
             call (the trainer calls it once per iteration).
-        randomization: Embodiment randomization ranges.
     """
 
     num_envs: int = 4
-    robots: Sequence[str] = ("go2",)
     episode_length_s: float = 20.0
     alive_reward: float = 0.0
     init_joint_noise: float = 0.0
     max_joint_velocity: float = 1000.0
     pool_size: int = 0
     pool_refresh: int = 0
+
+
+@dataclass
+class EnvCfg(EnvOptions):
+    """Configuration of :class:`LeggedEnv`: the :class:`EnvOptions` plus the robots and the
+    randomization (top-level sections of the recipe's configuration).
+
+    Attributes:
+        robots: Registered robot names or MJCF paths.
+        randomization: Embodiment randomization ranges.
+    """
+
+    robots: Sequence[str] = ("go2",)
     randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
 
 
