@@ -154,6 +154,14 @@ class ExperimentCfg:
     checkpoint_path: str = ""
     compile: bool = False
     """``torch.compile`` the networks (URMA actor, critic, the identifier's encoder and heads)."""
+    amp: bool = False
+    """Run the URMA actor and critic and the identifier's encoder and heads under bfloat16
+    autocast (outputs, parameters, gradients and optimizer state stay float32; the GRU stays
+    float32). For CUDA; on CPU it is slower than float32."""
+    tf32: bool = True
+    """On CUDA, let float32 matrix products use TensorFloat-32 tensor cores (10-bit mantissa
+    inputs, float32 accumulation; ``torch.set_float32_matmul_precision("high")``). No effect on
+    CPU."""
     env: EnvSectionCfg = field(default_factory=EnvSectionCfg)
     randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
     policy: PolicyCfg = field(default_factory=PolicyCfg)

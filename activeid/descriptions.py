@@ -26,7 +26,7 @@ same spirit, e.g. torque / 800 - 1; ours are tighter because they double as regr
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -102,17 +102,30 @@ class Normalizer:
     offset: torch.Tensor
     scale: torch.Tensor
     log: torch.Tensor
+    _copies: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def _like(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``offset``, ``scale``, ``log`` on ``x``'s device and dtype, copied once per pair (a
+        host -> GPU copy at every call would wait for the GPU queue)."""
+        key = (x.device, x.dtype)
+        if key not in self._copies:
+            self._copies[key] = (
+                self.offset.to(x),
+                self.scale.to(x),
+                self.log.to(x.device),
+            )
+        return self._copies[key]
 
     def normalize(self, physical: torch.Tensor) -> torch.Tensor:
         """Physical ``(..., D)`` -> normalized ``(..., D)``."""
-        log = self.log.to(physical.device)
+        offset, scale, log = self._like(physical)
         x = torch.where(log, torch.log10(physical.clamp_min(1e-9)), physical)
-        return (x - self.offset.to(physical)) / self.scale.to(physical)
+        return (x - offset) / scale
 
     def denormalize(self, normalized: torch.Tensor) -> torch.Tensor:
         """Normalized ``(..., D)`` -> physical ``(..., D)``."""
-        x = normalized * self.scale.to(normalized) + self.offset.to(normalized)
-        log = self.log.to(normalized.device)
+        offset, scale, log = self._like(normalized)
+        x = normalized * scale + offset
         return torch.where(log, torch.pow(10.0, x.clamp(max=6.0)), x)
 
 

@@ -99,11 +99,15 @@ def evaluate_method(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> E
     trainer.use_env(env)
     trainer.actions = "policy" if method == "active" else method
     traj = trainer.collect(env.max_episode_steps)
+    # The estimate after step t is the identifier's output on o_{t+1} (the collection carries only
+    # its GRU state; the reward module evaluates the heads on the "next" observations).
+    trainer.reward(traj)
+    nxt = traj.get("next")
     pj, pg = predictions_to_physical(
-        traj.get(keys.PRED_JOINT), traj.get(keys.PRED_GENERAL), traj.get(keys.JOINT_MASK)
+        nxt.get(keys.PRED_JOINT), nxt.get(keys.PRED_GENERAL), nxt.get(keys.JOINT_MASK)
     )
-    tj, tg = traj.get(keys.TRUE_JOINT_PHYSICAL), traj.get(keys.TRUE_GENERAL_PHYSICAL)
-    mask = traj.get(keys.JOINT_MASK)[..., None].float()
+    tj, tg = nxt.get(keys.TRUE_JOINT_PHYSICAL), nxt.get(keys.TRUE_GENERAL_PHYSICAL)
+    mask = nxt.get(keys.JOINT_MASK)[..., None].float()
     errors = {}
     for field, sl in JOINT_SLICES.items():
         e = ((pj[..., sl] - tj[..., sl]).abs() * mask).sum((-1, -2)) / (

@@ -8,8 +8,9 @@ bit for bit.
 
 Per iteration:
 
-1. Collect ``T`` steps of all ``N`` envs with ``TensorDictSequential(identifier, actor)``: the
-   identifier runs every step, so its GRU state is carried (reset where ``is_init``) and stored.
+1. Collect ``T`` steps of all ``N`` envs with ``TensorDictSequential(identifier encoder + GRU,
+   actor)``: the identifier's GRU state is carried every step (reset where ``is_init``) and
+   stored; its heads are left out (step 2 evaluates them once, batched).
 2. r_id for action a_t from the identifier's estimate *after* it has seen o_{t+1}
    (:class:`~activeid.modules.IdentificationReward` steps the identifier once more on the
    ``"next"`` observations from the stored state), added to the env's reward.
@@ -99,14 +100,32 @@ def make_networks(cfg: DictConfig) -> tuple[Any, Any, Any]:
     return actor, critic, identifier
 
 
+def _network_bodies(actor: Any, critic: Any, identifier: Any) -> list[torch.nn.Module]:
+    """The plain ``nn.Module`` networks inside the TorchRL wrappers (the identifier's GRU aside):
+    URMA actor, URMA critic, identifier encoder, identifier heads."""
+    return [
+        actor.module[0].module,
+        critic.module,
+        identifier.module[0].module,
+        identifier.module[3].module,
+    ]
+
+
+def autocast_networks(actor: Any, critic: Any, identifier: Any) -> None:
+    """bfloat16 autocast for the networks inside the TorchRL wrappers, in place
+    (:func:`activeid.modules.precision.autocast_module`; parameter names are unchanged)."""
+    from activeid.modules.precision import autocast_module
+
+    for body in _network_bodies(actor, critic, identifier):
+        autocast_module(body)
+
+
 def compile_networks(actor: Any, critic: Any, identifier: Any) -> None:
     """``torch.compile`` the networks inside the TorchRL wrappers, in place (``nn.Module.compile``
     keeps parameter names, so checkpoints are unaffected). The identifier's GRU stays eager
     (cuDNN); its per-step encoder and heads are compiled."""
-    actor.module[0].module.compile()
-    critic.module.compile()
-    identifier.module[0].module.compile()
-    identifier.module[3].module.compile()
+    for body in _network_bodies(actor, critic, identifier):
+        body.compile()
 
 
 def _flat(td: TensorDictBase) -> dict[str, torch.Tensor]:
@@ -140,6 +159,8 @@ class ActiveIdTrainer:
         self.cfg = cfg
         self.rank, self.world_size = distributed.rank(), distributed.world_size()
         self.device = distributed.device(cfg.device)
+        if self.device.type == "cuda":
+            torch.set_float32_matmul_precision("high" if cfg.tf32 else "highest")
         if env is None:
             n_local = distributed.local_num_envs(cfg.env.num_envs, len(cfg.robots))
             seed = distributed.rank_seed(cfg.seed)
@@ -151,11 +172,14 @@ class ActiveIdTrainer:
         distributed.broadcast_module(self.actor, self.critic, self.identifier)
         if self.rank > 0:
             torch.manual_seed(distributed.rank_seed(cfg.seed))
+        if cfg.amp:
+            autocast_networks(self.actor, self.critic, self.identifier)
         if cfg.compile:
             compile_networks(self.actor, self.critic, self.identifier)
         self.use_env(self.base_env, reset=False)
         self.actions = actions
-        self.policy = TensorDictSequential(self.identifier, self.actor)
+        # The rollout only carries the identifier's GRU state: r_id recomputes the predictions.
+        self.policy = TensorDictSequential(self.identifier.state_update_module(), self.actor)
         self.ppo_loss = ClipPPOLoss(
             self.actor,
             self.critic,
@@ -233,7 +257,7 @@ class ActiveIdTrainer:
                 if self.actions == "policy":
                     td = self.policy(td)
                 else:
-                    td = self.identifier(td)
+                    td = self.policy[0](td)
                     td.set(keys.ACTION, self._passive_action(td))
                 td, td_next = self.env.step_and_maybe_reset(td)
                 out.append(td)
@@ -261,7 +285,9 @@ class ActiveIdTrainer:
                 self.gae(batch)
         n = batch.shape[0]
         groups = min(cfg.loss.num_minibatches, n)
-        sums: dict[str, float] = {}
+        # Summed on the device and read once at the end: a host read per minibatch would stall
+        # the GPU queue 160 times per paper-scale iteration.
+        sums: dict[str, torch.Tensor] = {}
         count = 0
         for epoch in range(cfg.loss.ppo_epochs):
             if perms is None:
@@ -296,10 +322,11 @@ class ActiveIdTrainer:
                 grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.optim.max_grad_norm)
                 self.optimizer.step()
                 for k, v in losses.items():
-                    sums[k] = sums.get(k, 0.0) + float(v.detach().float().mean())
-                sums["grad_norm"] = sums.get("grad_norm", 0.0) + float(grad_norm)
+                    sums[k] = sums.get(k, 0.0) + v.detach().float().mean()
+                sums["grad_norm"] = sums.get("grad_norm", 0.0) + grad_norm.detach().float()
                 count += 1
-        return {k: v / count for k, v in sums.items()}
+        values = torch.stack(list(sums.values())).div(count).tolist()
+        return dict(zip(sums, values, strict=True))
 
     @torch.no_grad()
     def robot_errors(self, batch: TensorDictBase) -> dict[str, float]:

@@ -129,6 +129,24 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     }
 
 
+def profile_iteration(cfg_args: list[str], rows: int = 25) -> None:
+    """Print the ops that take the most device (CUDA) or CPU time in one iteration, after a
+    warm-up iteration."""
+    from torch.profiler import ProfilerActivity, profile
+
+    trainer = ActiveIdTrainer(load_cfg(CONFIG, cfg_args))
+    trainer.iteration_step()
+    cuda = trainer.device.type == "cuda"
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    _sync(trainer.device)
+    with profile(activities=activities) as prof:
+        trainer.iteration_step()
+        _sync(trainer.device)
+    sort = "self_cuda_time_total" if cuda else "self_cpu_time_total"
+    print(f"\nprofile of one iteration ({' '.join(cfg_args)}), sorted by {sort}:")
+    print(prof.key_averages().table(sort_by=sort, row_limit=rows, max_name_column_width=60))
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """Parse options, run the configurations, print the table and summary lines."""
     p = argparse.ArgumentParser(
@@ -140,6 +158,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--iterations", type=int, default=2, help="timed iterations (after one warm-up)")
     p.add_argument("--physics-steps", type=int, default=50)
     p.add_argument(
+        "--profile",
+        action="store_true",
+        help="profile one iteration at the first env count (torch.profiler), print its top ops",
+    )
+    p.add_argument(
         "overrides", nargs="*", help="extra recipe key=value items (e.g. loss.ppo_epochs=5)"
     )
     args = p.parse_args(argv)
@@ -147,6 +170,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     card = torch.cuda.get_device_name(0) if device.startswith("cuda") else "cpu"
     print(f"card: {card} | backend: {args.backend} | torch {torch.__version__}")
     rows = []
+    first_cfg_args: list[str] = []
     for n in args.num_envs:
         cfg_args = [
             f"backend={args.backend}",
@@ -156,6 +180,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             "logger.progress_bar=false",
             *args.overrides,
         ]
+        first_cfg_args = first_cfg_args or cfg_args
         rows.append(measure(cfg_args, args.iterations, args.physics_steps))
         r = rows[-1]
         print(f"  envs={n}: end-to-end {r['end_to_end']:,.0f} steps/s", flush=True)
@@ -183,6 +208,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             f"end_to_end_steps_per_s={r['end_to_end']:.1f} "
             f"env_over_physics={r['env_sps'] / r['physics_sps']:.3f}"
         )
+    if args.profile:
+        profile_iteration(first_cfg_args)
 
 
 if __name__ == "__main__":

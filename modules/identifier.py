@@ -320,6 +320,17 @@ class IdentificationNet(TensorDictSequential):
         """The wrapped :class:`~torchrl.modules.GRUModule`."""
         return self.module[2]
 
+    def state_update_module(self) -> TensorDictSequential:
+        """The encoder and GRU of this net without its heads, sharing its parameters.
+
+        It reads the same inputs and writes only ``("next", keys.hidden)``: the module to run at
+        every rollout step when the predictions are recomputed afterwards (e.g. by
+        :class:`~activeid.modules.IdentificationReward`, which steps the identifier once more on the
+        ``"next"`` observations from the stored state), so that the per-joint head, the costliest
+        part of a step, is not evaluated twice.
+        """
+        return TensorDictSequential(*self.module[:3], selected_out_keys=[_next(self.keys.hidden)])
+
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The env transform that adds (and resets to zero) the GRU state ``keys.hidden``.
 

@@ -19,8 +19,9 @@ outside the env (:mod:`activeid.modules`). Keys and shapes: :mod:`activeid.keys`
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -96,6 +97,15 @@ class _RobotBlock:
     backend: object
     rows: slice
     pool: EmbodimentPool | None = None
+    #: The robot's hinge ``qpos`` / ``qvel`` addresses on the env device (built once: a host ->
+    #: device copy inside the step would wait for the GPU queue).
+    qpos_index: torch.Tensor | None = None
+    dof_index: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        device = self.backend.device
+        self.qpos_index = torch.as_tensor(self.model.qpos_adr, dtype=torch.long, device=device)
+        self.dof_index = torch.as_tensor(self.model.dof_adr, dtype=torch.long, device=device)
 
 
 class LeggedEnv(EnvBase):
@@ -160,6 +170,7 @@ class LeggedEnv(EnvBase):
             )
             start += count
         self.max_joints = max(b.model.num_joints for b in self.blocks)
+        self._side_streams: list[torch.cuda.Stream] | None = None
         self.max_episode_steps = round(cfg.episode_length_s / CONTROL_DT)
         self.robot_names = tuple(b.model.name for b in self.blocks)
         self._init_buffers()
@@ -359,8 +370,7 @@ class LeggedEnv(EnvBase):
         ids = ids.to(sim.device)
         qpos[ids, 2] = (spawn_height + 0.005).to(sim.device, sim.dtype)
         qpos[ids, 3] = 1.0
-        qadr = torch.as_tensor(block.model.qpos_adr, device=sim.device)
-        qpos[ids[:, None], qadr] = q_joint.to(sim.device, sim.dtype)
+        qpos[ids[:, None], block.qpos_index] = q_joint.to(sim.device, sim.dtype)
         qvel = torch.zeros(sim.num_envs, sim.nv, dtype=sim.dtype, device=sim.device)
         sim.reset(mask.to(sim.device), qpos, qvel)
 
@@ -477,8 +487,8 @@ class LeggedEnv(EnvBase):
             sim, jr = b.backend, b.model.num_joints
             qpos, qvel = sim.qpos.to(dev, torch.float32), sim.qvel.to(dev, torch.float32)
             root[b.rows], root_vel[b.rows] = qpos[:, :7], qvel[:, :6]
-            q[b.rows, :jr] = qpos[:, torch.as_tensor(b.model.qpos_adr, device=dev)]
-            qd[b.rows, :jr] = qvel[:, torch.as_tensor(b.model.dof_adr, device=dev)]
+            q[b.rows, :jr] = qpos[:, b.qpos_index.to(dev)]
+            qd[b.rows, :jr] = qvel[:, b.dof_index.to(dev)]
             tau[b.rows, :jr] = sim.actuator_force.to(dev, torch.float32)
         return root, root_vel, q, qd, tau
 
@@ -489,13 +499,15 @@ class LeggedEnv(EnvBase):
         target = joint_targets(action, self.q_nominal, self.action_scale)
         # Joint velocities at the start of the step: the ones the last observation was built from.
         limits = torque_speed_limits(self._last_qd, self.max_torque, self.max_velocity)
-        for b in self.blocks:
-            sim, jr = b.backend, b.model.num_joints
-            sim.write_fields(
-                {"actuator_forcerange": limits[b.rows, :jr].to(sim.device, sim.dtype)},
-                recompute=False,
-            )
-            sim.step(target[b.rows, :jr].to(sim.device, sim.dtype), SUBSTEPS)
+        with self._physics_streams() as streams:
+            for b, stream in zip(self.blocks, streams, strict=True):
+                with stream:
+                    sim, jr = b.backend, b.model.num_joints
+                    sim.write_fields(
+                        {"actuator_forcerange": limits[b.rows, :jr].to(sim.device, sim.dtype)},
+                        recompute=False,
+                    )
+                    sim.step(target[b.rows, :jr].to(sim.device, sim.dtype), SUBSTEPS)
         self.prev_action = action
         self.step_count += 1
         overflow = torch.cat([b.backend.overflow.to(self.device) for b in self.blocks])
@@ -518,6 +530,30 @@ class LeggedEnv(EnvBase):
         out.set(keys.TRUNCATED, truncated)
         out.set(keys.DONE, terminated | truncated)
         return out
+
+    @contextlib.contextmanager
+    def _physics_streams(self) -> Iterator[list[contextlib.AbstractContextManager]]:
+        """One stream context per robot block for its physics step.
+
+        On CUDA with several robots, each robot's (small, latency-bound) simulator step runs on
+        its own CUDA stream, so the robots' graphs overlap instead of queueing one after the
+        other: the side streams wait for the work queued so far on the current stream, and the
+        current stream waits for all of them on exit (tensors of the current stream are only
+        freed after that, so no ``record_stream`` is needed). Elsewhere the contexts do nothing.
+        """
+        if self.device.type != "cuda" or len(self.blocks) == 1:
+            yield [contextlib.nullcontext() for _ in self.blocks]
+            return
+        if self._side_streams is None:
+            self._side_streams = [torch.cuda.Stream(self.device) for _ in self.blocks]
+        main = torch.cuda.current_stream(self.device)
+        for s in self._side_streams:
+            s.wait_stream(main)
+        try:
+            yield [torch.cuda.stream(s) for s in self._side_streams]
+        finally:
+            for s in self._side_streams:
+                main.wait_stream(s)
 
     def _observe(
         self, nan_resets: torch.Tensor, overflow_resets: torch.Tensor, gathered: tuple | None = None

@@ -36,6 +36,20 @@ def test_outputs_shapes_and_keys(obs_factory, sizes):
     assert (out[K.PRED_JOINT][0, 3:] == 0).all()
 
 
+def test_state_update_module_advances_the_same_hidden_state(obs_factory, sizes):
+    """The headless module writes the full net's next GRU state (reset rows included), shares its
+    parameters and writes no predictions."""
+    net = _net(sizes)
+    td = obs_factory([4, 4, 4], 4)
+    td[K.IDENTIFIER_HIDDEN] = torch.randn(3, 1, 32)
+    td[K.IS_INIT] = torch.tensor([[True], [False], [False]])
+    state_update = net.state_update_module()
+    out, ref = state_update(td.clone()), net(td.clone())
+    torch.testing.assert_close(out["next", *K.IDENTIFIER_HIDDEN], ref["next", *K.IDENTIFIER_HIDDEN])
+    assert K.PRED_JOINT not in out.keys(True) and K.PRED_GENERAL not in out.keys(True)
+    assert {id(p) for p in state_update.parameters()} <= {id(p) for p in net.parameters()}
+
+
 def test_hidden_state_resets_exactly_where_is_init(obs_factory, sizes):
     """A row with is_init ignores its stored hidden state; the others use it."""
     net = _net(sizes)
