@@ -202,7 +202,8 @@ class ActiveIdTrainer:
         if actions == "policy":
             params += list(self.actor.parameters()) + list(self.critic.parameters())
         self.params = params
-        self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr)
+        # One fused kernel for the whole Adam step on CUDA (same update as the per-tensor loop).
+        self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, fused=self.device.type == "cuda")
         n, t = cfg.env.num_envs, cfg.collector.rollout_steps
         self.frames_per_iteration = n * t  # over all ranks: env.num_envs is the total
         self.total_iterations = max(1, cfg.collector.total_frames // self.frames_per_iteration)
@@ -283,6 +284,9 @@ class ActiveIdTrainer:
         if self.actions == "policy":
             with torch.no_grad():
                 self.gae(batch)
+        # Only what the losses read goes into the minibatches: the rollout also holds the
+        # "next" step, physical targets and ground truth, several times the size.
+        batch = batch.select(*self._update_keys(), strict=False)
         n = batch.shape[0]
         groups = min(cfg.loss.num_minibatches, n)
         # Summed on the device and read once at the end: a host read per minibatch would stall
@@ -327,6 +331,16 @@ class ActiveIdTrainer:
                 count += 1
         values = torch.stack(list(sums.values())).div(count).tolist()
         return dict(zip(sums, values, strict=True))
+
+    def _update_keys(self) -> list:
+        """Rollout keys the PPO and identification losses read once GAE has run."""
+        wanted = list(self.id_loss.in_keys)
+        if self.actions == "policy":
+            tk = self.ppo_loss.tensor_keys
+            wanted += [*self.ppo_loss.in_keys, tk.advantage, tk.value_target]
+        # "next" entries only serve GAE, which has already run.
+        unique = dict.fromkeys(k for k in wanted if not (isinstance(k, tuple) and k[0] == "next"))
+        return list(unique)
 
     @torch.no_grad()
     def robot_errors(self, batch: TensorDictBase) -> dict[str, float]:
