@@ -58,7 +58,8 @@ class _Timer:
 
 
 def physics_only(trainer: ActiveIdTrainer, steps: int) -> float:
-    """Control steps/s of the backends alone (same models, same decimation, random targets)."""
+    """Control steps/s of the backends alone (same models, same decimation, random targets, the
+    robots on the env's CUDA streams)."""
     from activeid.robots.builder import SUBSTEPS
 
     env, dev = trainer.base_env, trainer.device
@@ -69,13 +70,19 @@ def physics_only(trainer: ActiveIdTrainer, steps: int) -> float:
             2 * torch.rand(sim.num_envs, jr, device=dev) - 1
         )
         ctrls.append(q.to(sim.device, sim.dtype))
-    for b, c in zip(env.blocks, ctrls, strict=True):  # warm-up (graph capture)
-        b.backend.step(c, SUBSTEPS)
+
+    def step_all() -> None:
+        # The env's own per-robot streams (overlapping robots on CUDA), as in LeggedEnv.step.
+        with env._physics_streams() as streams:
+            for b, c, stream in zip(env.blocks, ctrls, streams, strict=True):
+                with stream:
+                    b.backend.step(c, SUBSTEPS)
+
+    step_all()  # warm-up (graph capture)
     _sync(dev)
     t = time.perf_counter()
     for _ in range(steps):
-        for b, c in zip(env.blocks, ctrls, strict=True):
-            b.backend.step(c, SUBSTEPS)
+        step_all()
     _sync(dev)
     return env.num_envs * steps / (time.perf_counter() - t)
 
