@@ -158,6 +158,10 @@ class ExperimentCfg:
     """Run the URMA actor and critic and the identifier's encoder and heads under bfloat16
     autocast (outputs, parameters, gradients and optimizer state stay float32; the GRU stays
     float32). For CUDA; on CPU it is slower than float32."""
+    cudagraph_policy: bool = False
+    """On CUDA, replay the rollout policy (identifier encoder + GRU step, URMA actor, action
+    sampling) as one CUDA graph per step (``tensordict.nn.CudaGraphModule``): one launch instead of
+    hundreds. Ignored on CPU."""
     tf32: bool = True
     """On CUDA, let float32 matrix products use TensorFloat-32 tensor cores (10-bit mantissa
     inputs, float32 accumulation; ``torch.set_float32_matmul_precision("high")``). No effect on

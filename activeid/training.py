@@ -180,6 +180,11 @@ class ActiveIdTrainer:
         self.actions = actions
         # The rollout only carries the identifier's GRU state: r_id recomputes the predictions.
         self.policy = TensorDictSequential(self.identifier.state_update_module(), self.actor)
+        self.rollout_policy = self.policy
+        if cfg.cudagraph_policy and self.device.type == "cuda":
+            from tensordict.nn import CudaGraphModule
+
+            self.rollout_policy = CudaGraphModule(self.policy, warmup=3)
         self.ppo_loss = ClipPPOLoss(
             self.actor,
             self.critic,
@@ -248,6 +253,19 @@ class ActiveIdTrainer:
         if reset:
             self.carry = self.env.reset()
 
+    def _run_rollout_policy(self, td: TensorDictBase) -> TensorDictBase:
+        if self.rollout_policy is self.policy:
+            return self.policy(td)
+        try:
+            return self.rollout_policy(td)
+        except RuntimeError as err:  # the capture failed: stay eager from now on
+            warnings.warn(
+                f"CUDA-graph capture of the rollout policy failed ({err}); running it eagerly",
+                stacklevel=2,
+            )
+            self.rollout_policy = self.policy
+            return self.policy(td)
+
     @torch.no_grad()
     def collect(self, steps: int) -> TensorDictBase:
         """Roll the env ``steps`` control steps from the carried state; returns ``(N, T)``."""
@@ -256,7 +274,7 @@ class ActiveIdTrainer:
         with set_exploration_type(ExplorationType.RANDOM):
             for _ in range(steps):
                 if self.actions == "policy":
-                    td = self.policy(td)
+                    td = self._run_rollout_policy(td)
                 else:
                     td = self.policy[0](td)
                     td.set(keys.ACTION, self._passive_action(td))

@@ -108,7 +108,7 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     for b in trainer.base_env.blocks:
         b.backend.step = timers["physics"].wrap(b.backend.step)
     trainer.env.step_and_maybe_reset = timers["env"].wrap(trainer.env.step_and_maybe_reset)
-    trainer.policy.forward = timers["inference"].wrap(trainer.policy.forward)
+    trainer.rollout_policy = timers["inference"].wrap(trainer.rollout_policy)
     trainer.base_env.refresh_pools()
     batch = trainer.collect(cfg.collector.rollout_steps)
     timers["reward"].wrap(trainer.reward)(batch)
