@@ -128,6 +128,33 @@ def compile_networks(actor: Any, critic: Any, identifier: Any) -> None:
         body.compile()
 
 
+def _same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
+    return (
+        a.data_ptr() == b.data_ptr()
+        and a.shape == b.shape
+        and a.stride() == b.stride()
+        and a.dtype == b.dtype
+    )
+
+
+def _constant_entries(td: TensorDictBase, candidates: Sequence) -> dict:
+    """Of the ``candidates`` (keys an env promises never to modify in place), those a step holds
+    as one tensor on both sides (root and ``"next"``): env buffers handed out at every step."""
+    out = {}
+    for key in candidates:
+        full = ("next", *key) if isinstance(key, tuple) else ("next", key)
+        root, nxt = td.get(key, None), td.get(full, None)
+        if root is not None and nxt is not None and _same_tensor(root, nxt):
+            out[key] = out[full] = nxt
+    return out
+
+
+def _empty_rollout(step: TensorDictBase, steps: int) -> TensorDictBase:
+    """An uninitialized ``(N, steps)`` tensordict with the entries of one ``(N,)`` step."""
+    n = step.batch_size[0]
+    return step.apply(lambda v: v.new_empty((n, steps, *v.shape[1:])), batch_size=[n, steps])
+
+
 def _flat(td: TensorDictBase) -> dict[str, torch.Tensor]:
     return {k: v.cpu() for k, v in td.flatten_keys("/").items()}
 
@@ -268,21 +295,38 @@ class ActiveIdTrainer:
 
     @torch.no_grad()
     def collect(self, steps: int) -> TensorDictBase:
-        """Roll the env ``steps`` control steps from the carried state; returns ``(N, T)``."""
-        out = []
+        """Roll the env ``steps`` control steps from the carried state; returns ``(N, T)``.
+
+        Steps are written into one preallocated ``(N, T)`` buffer as they come (no second copy
+        of the rollout at the end). Entries the env hands out as the same tensor at every step
+        (the env's ``constant_keys``: joint mask, nominal descriptions, robot id) are stored
+        once, as expanded views.
+        """
+        buffer: TensorDictBase | None = None
+        shared: dict = {}
         td = self.carry
         with set_exploration_type(ExplorationType.RANDOM):
-            for _ in range(steps):
+            for t in range(steps):
                 if self.actions == "policy":
                     td = self._run_rollout_policy(td)
                 else:
                     td = self.policy[0](td)
                     td.set(keys.ACTION, self._passive_action(td))
                 td, td_next = self.env.step_and_maybe_reset(td)
-                out.append(td)
+                if buffer is None:
+                    shared = _constant_entries(td, getattr(self.base_env, "constant_keys", ()))
+                    buffer = _empty_rollout(td.exclude(*shared), steps)
+                for key, value in list(shared.items()):
+                    if not _same_tensor(td.get(key), value):  # not shared after all: per step
+                        buffer.set(key, value.unsqueeze(1).expand(-1, steps, *value.shape[1:]))
+                        buffer.set(key, buffer.get(key).clone())
+                        del shared[key]
+                buffer[:, t] = td.exclude(*shared)
                 td = td_next
         self.carry = td
-        return torch.stack(out, dim=1)
+        for key, value in shared.items():
+            buffer.set(key, value.unsqueeze(1).expand(-1, steps, *value.shape[1:]))
+        return buffer
 
     # --------------------------------------------------------------------------------- update
     def _lr(self) -> float:

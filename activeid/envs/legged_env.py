@@ -120,6 +120,14 @@ class LeggedEnv(EnvBase):
     """
 
     batch_locked = True
+    #: Entries whose tensor is the same env buffer at every step and is never modified in place
+    #: (consumers may store them once per rollout instead of once per step).
+    constant_keys: tuple = (
+        keys.JOINT_MASK,
+        keys.NOMINAL_JOINT_DESCRIPTION,
+        keys.NOMINAL_GENERAL_DESCRIPTION,
+        keys.ROBOT_ID,
+    )
 
     def __init__(
         self,
