@@ -1,4 +1,5 @@
-"""The training recipe and evaluation: smoke run, exact resume, and configuration errors."""
+"""The training recipe and evaluation: smoke run, exact resume, configuration errors, and the
+trainer's rollout buffer."""
 
 from __future__ import annotations
 
@@ -8,7 +9,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from activeid import keys
 from activeid.checkpoint import load_checkpoint, save_checkpoint
 from activeid.config import ConfigError, load_cfg
 from activeid.training import ActiveIdTrainer
@@ -182,3 +185,32 @@ def test_recipe_sigterm_writes_checkpoint_and_exits_cleanly(tmp_path: Path) -> N
     assert "SIGTERM" in out
     state = load_checkpoint(tmp_path / "sig" / "checkpoint.pt")
     assert 1 <= state["iteration"] < state["config"]["collector"]["total_frames"] // 32
+
+
+def test_collect_equals_stacked_steps_and_shares_constants():
+    """The trainer writes steps into one buffer: the same data as stacking the steps, with the
+    env's constant entries stored once (stride 0 over time)."""
+    short = ["env.num_envs=4", "env.pool_size=8", "env.episode_length_s=0.2"]  # ends at 10 steps
+    trainer = ActiveIdTrainer(load_cfg(CONFIG, [*TINY, *short, "logger.backend=''"]))
+    env_state, carry = trainer.base_env.get_state(), trainer.carry.clone()
+    torch.manual_seed(1)
+    batch = trainer.collect(24)
+
+    trainer.base_env.set_state(env_state)
+    td = carry
+    torch.manual_seed(1)
+    steps = []
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        for _ in range(24):
+            step, td = trainer.env.step_and_maybe_reset(trainer.policy(td))
+            steps.append(step)
+    reference = torch.stack(steps, dim=1)
+
+    assert batch.batch_size == reference.batch_size == torch.Size([4, 24])
+    assert set(batch.keys(True, True)) == set(reference.keys(True, True))
+    for key in reference.keys(True, True):
+        assert torch.equal(batch.get(key), reference.get(key)), key
+    assert reference.get(("next", keys.DONE)).any()  # the rollout crossed episode ends
+    for key in (keys.JOINT_MASK, keys.NOMINAL_JOINT_DESCRIPTION, ("next", *keys.JOINT_MASK)):
+        assert batch.get(key).stride(1) == 0, key
+    assert batch.get(keys.JOINT_STATE).stride(1) != 0
