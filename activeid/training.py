@@ -46,6 +46,10 @@ from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
 from activeid.envs.legged_env import EnvCfg, LeggedEnv
 from activeid.randomization import RandomizationCfg
 
+#: Samples per network call when a whole rollout is scored at once (r_id, values for GAE): keeps
+#: the per-joint activations of a paper-scale rollout (16384 x 128 steps) to a few GiB.
+INFERENCE_BATCH = 2**18
+
 
 def make_env_from_cfg(
     cfg: DictConfig,
@@ -223,12 +227,16 @@ class ActiveIdTrainer:
             # Several processes: the trainer normalizes over all ranks' minibatches instead.
             normalize_advantage=cfg.loss.normalize_advantage and self.world_size == 1,
         )
+        # Values come from values() (chunked critic passes), so GAE runs without a network.
         self.gae = GAE(
-            gamma=cfg.loss.gamma, lmbda=cfg.loss.lmbda, value_network=self.critic, average_gae=False
+            gamma=cfg.loss.gamma, lmbda=cfg.loss.lmbda, value_network=None, average_gae=False
         )
         self.id_loss = IdentificationLoss(self.identifier)
         self.reward = IdentificationReward(
-            self.identifier, temperature=cfg.reward.temperature, mode="add"
+            self.identifier,
+            temperature=cfg.reward.temperature,
+            mode="add",
+            max_batch=INFERENCE_BATCH,
         )
         params = list(self.identifier.parameters())
         if actions == "policy":
@@ -334,6 +342,19 @@ class ActiveIdTrainer:
             return self.cfg.optim.lr
         return self.cfg.optim.lr * max(0.0, 1.0 - self.iteration / self.total_iterations)
 
+    @torch.no_grad()
+    def advantages(self, batch: TensorDictBase) -> TensorDictBase:
+        """GAE on a ``(N, T)`` rollout, in place: the critic's values of ``o_t`` and ``o_{t+1}``
+        in chunks of at most :data:`INFERENCE_BATCH` samples, then TorchRL's ``GAE``."""
+        value_key = self.gae.tensor_keys.value
+        rows = max(1, INFERENCE_BATCH // max(1, batch.batch_size[1:].numel()))
+        for prefix in ((), ("next",)):
+            part = batch.get(prefix) if prefix else batch
+            inputs = part.select(*self.critic.in_keys)
+            values = [self.critic(chunk).get(value_key) for chunk in inputs.split(rows)]
+            batch.set((*prefix, value_key), torch.cat(values, 0))
+        return self.gae(batch)
+
     def update(
         self, batch: TensorDictBase, perms: Sequence[torch.Tensor] | None = None
     ) -> dict[str, float]:
@@ -344,8 +365,7 @@ class ActiveIdTrainer:
         for group in self.optimizer.param_groups:
             group["lr"] = self._lr()
         if self.actions == "policy":
-            with torch.no_grad():
-                self.gae(batch)
+            self.advantages(batch)
         # Only what the losses read goes into the minibatches: the rollout also holds the
         # "next" step, physical targets and ground truth, several times the size.
         batch = batch.select(*self._update_keys(), strict=False)

@@ -112,7 +112,7 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     trainer.base_env.refresh_pools()
     batch = trainer.collect(cfg.collector.rollout_steps)
     timers["reward"].wrap(trainer.reward)(batch)
-    timers["gae"].wrap(trainer.gae)(batch.clone())
+    timers["gae"].wrap(trainer.advantages)(batch.clone())
     timers["update"].wrap(trainer.update)(batch)
     phys = physics_only(trainer, physics_steps)
     split = {k: v.total for k, v in timers.items()}

@@ -76,6 +76,9 @@ class IdentificationReward(TensorDictModuleBase):
         mode: ``"separate"`` (only ``reward_id``), ``"add"`` (``reward += coef * r_id``) or
             ``"replace"`` (``reward = coef * r_id``).
         coef: Scale of r_id in ``reward`` for ``"add"`` and ``"replace"``.
+        max_batch: At most this many samples (product of the batch dimensions) per identifier
+            call: the rollout is scored in chunks of whole leading-dimension rows, bounding the
+            memory of the per-joint head on large rollouts. ``None``: one call.
 
     Raises:
         ValueError: For a non-positive temperature or an unknown mode.
@@ -115,6 +118,7 @@ class IdentificationReward(TensorDictModuleBase):
         temperature: float = 0.1,
         mode: Literal["separate", "add", "replace"] = "separate",
         coef: float = 1.0,
+        max_batch: int | None = None,
     ) -> None:
         super().__init__()
         if temperature <= 0:
@@ -126,6 +130,7 @@ class IdentificationReward(TensorDictModuleBase):
         self.temperature = temperature
         self.mode = mode
         self.coef = coef
+        self.max_batch = max_batch
         self._tensor_keys = self._AcceptedKeys()
 
     @property
@@ -200,8 +205,14 @@ class IdentificationReward(TensorDictModuleBase):
                 K.IS_INIT,
                 torch.zeros(*inputs.batch_size, 1, dtype=torch.bool, device=inputs.device),
             )
+        rows = inputs.shape[0] if inputs.ndim else 1
+        if self.max_batch is not None and inputs.ndim:
+            rows = max(1, self.max_batch // max(1, inputs.batch_size[1:].numel()))
         with set_recurrent_mode(False):
-            out = identifier(inputs)
+            if inputs.ndim == 0 or rows >= inputs.shape[0]:
+                out = identifier(inputs)
+            else:
+                out = torch.cat([identifier(chunk) for chunk in inputs.split(rows)], 0)
         tensordict.set(self.tensor_keys.pred_joint, out.get(identifier.keys.pred_joint))
         tensordict.set(self.tensor_keys.pred_general, out.get(identifier.keys.pred_general))
 

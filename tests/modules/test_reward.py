@@ -117,3 +117,19 @@ def test_reward_scores_the_estimate_after_the_next_observation(env_factory, size
     torch.testing.assert_close(pred_next[done], ref)
     r = rollout["next", K.ID_REWARD]
     assert r.shape == (2, 7, 1) and ((r > 0) & (r <= 1)).all()
+
+
+def test_reward_in_chunks_equals_one_call(env_factory, sizes):
+    """Scoring the rollout in chunks of rows (max_batch) gives the one-call rewards."""
+    torch.manual_seed(0)
+    identifier = make_identifier(**sizes["identifier"])
+    actor = make_urma_actor(**sizes["actor"])
+    env = env_factory(
+        identifier.make_tensordict_primer(), episode_len=3, num_joints=(3, 5, 4, 2, 5)
+    )
+    with torch.no_grad():
+        rollout = env.rollout(4, TensorDictSequential(identifier, actor), break_when_any_done=False)
+    whole = IdentificationReward(identifier)(rollout.clone())
+    chunked = IdentificationReward(identifier, max_batch=8)(rollout.clone())  # 2 rows per call
+    for key in (("next", *K.PRED_JOINT), ("next", K.ID_REWARD)):
+        torch.testing.assert_close(chunked[key], whole[key], rtol=1e-6, atol=1e-7)
