@@ -481,6 +481,9 @@ class ActiveIdTrainer:
             }
         )
         metrics.update(self.robot_errors(batch))
+        if self.device.type == "cuda":  # to plot: memory must stay flat over a long run
+            metrics["gpu_memory_gib"] = torch.cuda.memory_allocated(self.device) / 2**30
+            metrics["gpu_peak_memory_gib"] = torch.cuda.max_memory_allocated(self.device) / 2**30
         return distributed.reduce_metrics(metrics)  # mean over ranks, counts summed
 
     # ---------------------------------------------------------------------------- checkpoints
