@@ -16,10 +16,10 @@ export PYTHONWARNINGS=ignore
 quiet() { grep -v "^Module \|^Warp \|^   " ; }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
-timeout 170 $tt --profile 2>&1 | grep -v "^Module \|^Warp " | tail -70 > "$O/train_4096.txt"
-timeout 80 $tt amp=true 2>&1 | quiet | tail -7 > "$O/train_4096_amp.txt"
-timeout 80 $tt amp=true cudagraph_policy=true 2>&1 | quiet | tail -7 > "$O/train_4096_amp_graph.txt"
-timeout 80 python3 benchmarks/modules_throughput.py --device cuda --num-envs 4096 --iters 5 --compile 2>&1 | quiet | tail -14 > "$O/modules_compile.txt"
-timeout 70 python3 benchmarks/env_throughput.py --backend warp --device cuda --num-envs 4096 --pool-size 4096 --steps 40 --repeats 1 --no-rollout 2>&1 | quiet | tail -12 > "$O/env_pool.txt"
+timeout 200 $tt --profile 2>&1 | grep -v "^Module \|^Warp " | tail -70 > "$O/train_4096.txt"
+timeout 70 $tt amp=true 2>&1 | quiet | tail -7 > "$O/train_4096_amp.txt"
+timeout 70 $tt amp=true cudagraph_policy=true 2>&1 | quiet | tail -7 > "$O/train_4096_amp_graph.txt"
+timeout 70 python3 benchmarks/modules_throughput.py --device cuda --num-envs 4096 --iters 5 --compile 2>&1 | quiet | tail -14 > "$O/modules_compile.txt"
+timeout 60 python3 benchmarks/env_throughput.py --backend warp --device cuda --num-envs 4096 --pool-size 4096 --steps 40 --repeats 1 --no-rollout 2>&1 | quiet | tail -12 > "$O/env_pool.txt"
 timeout 60 python3 -P -m pytest -m gpu --warp-device cuda -q tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py 2>&1 | quiet | tail -6 > "$O/gpu_tests.txt"
 tail -n 8 "$O"/*.txt
