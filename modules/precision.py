@@ -9,7 +9,7 @@ checkpoints move freely between precisions.
 
 from __future__ import annotations
 
-import functools
+import types
 from typing import Any
 
 import torch
@@ -32,7 +32,8 @@ def autocast_module(module: nn.Module, dtype: torch.dtype = torch.bfloat16) -> n
     """Make ``module``'s forward run under ``torch.autocast(dtype)``, in place.
 
     The autocast device type follows the module's parameters at call time. Outputs (tensors, or
-    tuples/lists of tensors) that are floating point come back as float32.
+    tuples/lists of tensors) that are floating point come back as float32. The class's
+    ``forward`` is the one wrapped (an instance-level ``forward`` set before is replaced).
 
     Args:
         module: The module (e.g. a :class:`~activeid.modules.URMA` network).
@@ -42,16 +43,15 @@ def autocast_module(module: nn.Module, dtype: torch.dtype = torch.bfloat16) -> n
     Returns:
         ``module`` itself.
     """
-    forward = module.forward
+    class_forward = type(module).forward
 
-    @functools.wraps(forward)
-    def autocast_forward(*args: Any, **kwargs: Any) -> Any:  # noqa: ANN401
-        device = next(module.parameters()).device.type
+    def autocast_forward(self: nn.Module, *args: Any, **kwargs: Any) -> Any:  # noqa: ANN401
+        device = next(self.parameters()).device.type
         with torch.autocast(device_type=device, dtype=dtype):
-            out = forward(*args, **kwargs)
+            out = class_forward(self, *args, **kwargs)
         return _to_float32(out)
 
-    # An instance attribute: nn.Module.__call__ (and torch.compile) runs it in place of the
-    # class's forward; the module's structure and state_dict do not change.
-    module.forward = autocast_forward
+    # A method bound to the instance: nn.Module.__call__ (and torch.compile) runs it in place of
+    # the class's forward, the state_dict does not change, and a deepcopy rebinds it to the copy.
+    module.forward = types.MethodType(autocast_forward, module)
     return module

@@ -3,6 +3,8 @@ state_dict is unchanged."""
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import nn
 
@@ -39,3 +41,20 @@ def test_autocast_urma_actor_keeps_float32_distribution(obs_factory, sizes):
     for key in ("loc", "scale", "action", "action_log_prob"):
         assert out[key].dtype == torch.float32, key
     assert torch.isfinite(out["action_log_prob"]).all()
+
+
+def test_autocast_module_survives_deepcopy():
+    """A deep copy runs under autocast with its own parameters, not the original's."""
+    torch.manual_seed(0)
+    net = autocast_module(nn.Sequential(nn.Linear(4, 8), nn.ELU(), nn.Linear(8, 2)))
+    twin = copy.deepcopy(net)
+    with torch.no_grad():
+        for p in twin.parameters():
+            p.add_(1.0)
+    x = torch.randn(5, 4)
+    assert twin(x).dtype == torch.float32
+    assert not torch.allclose(twin(x), net(x))
+    seen = []
+    twin[0].register_forward_hook(lambda mod, args, out: seen.append(out.dtype))
+    twin(x)
+    assert seen == [torch.bfloat16]
