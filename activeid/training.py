@@ -346,13 +346,13 @@ class ActiveIdTrainer:
     def advantages(self, batch: TensorDictBase) -> TensorDictBase:
         """GAE on a ``(N, T)`` rollout, in place: the critic's values of ``o_t`` and ``o_{t+1}``
         in chunks of at most :data:`INFERENCE_BATCH` samples, then TorchRL's ``GAE``."""
+        from activeid.modules.batching import apply_in_chunks
+
         value_key = self.gae.tensor_keys.value
-        rows = max(1, INFERENCE_BATCH // max(1, batch.batch_size[1:].numel()))
         for prefix in ((), ("next",)):
             part = batch.get(prefix) if prefix else batch
-            inputs = part.select(*self.critic.in_keys)
-            values = [self.critic(chunk).get(value_key) for chunk in inputs.split(rows)]
-            batch.set((*prefix, value_key), torch.cat(values, 0))
+            out = apply_in_chunks(self.critic, part.select(*self.critic.in_keys), INFERENCE_BATCH)
+            batch.set((*prefix, value_key), out.get(value_key))
         return self.gae(batch)
 
     def update(

@@ -39,6 +39,7 @@ from torchrl.modules import set_recurrent_mode
 
 from activeid import keys as K
 
+from .batching import apply_in_chunks
 from .loss import identification_errors
 
 __all__ = ["IdentificationReward", "identification_reward"]
@@ -205,14 +206,8 @@ class IdentificationReward(TensorDictModuleBase):
                 K.IS_INIT,
                 torch.zeros(*inputs.batch_size, 1, dtype=torch.bool, device=inputs.device),
             )
-        rows = inputs.shape[0] if inputs.ndim else 1
-        if self.max_batch is not None and inputs.ndim:
-            rows = max(1, self.max_batch // max(1, inputs.batch_size[1:].numel()))
         with set_recurrent_mode(False):
-            if inputs.ndim == 0 or rows >= inputs.shape[0]:
-                out = identifier(inputs)
-            else:
-                out = torch.cat([identifier(chunk) for chunk in inputs.split(rows)], 0)
+            out = apply_in_chunks(identifier, inputs, self.max_batch)
         tensordict.set(self.tensor_keys.pred_joint, out.get(identifier.keys.pred_joint))
         tensordict.set(self.tensor_keys.pred_general, out.get(identifier.keys.pred_general))
 
