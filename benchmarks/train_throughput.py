@@ -2,10 +2,11 @@
 
 For each env count: end-to-end env steps/s of ``ActiveIdTrainer.iteration_step`` (collect -> r_id
 -> GAE -> PPO + identification epochs; un-instrumented pass), then an instrumented pass that splits
-one iteration into physics (the backends' decimated step), env glue (the rest of the env step:
-observations, terminations, resets, TorchRL plumbing), policy + identifier inference, r_id, GAE and
-the PPO/identifier update (synchronized timers), and the physics-only steps/s of the same
-randomized models (``backend.step`` alone with the same decimation, graph replay on CUDA). Prints a
+one iteration into physics (``LeggedEnv.step_physics``: every robot's decimated step), env glue
+(the rest of the env step: observations, terminations, resets, TorchRL plumbing), policy +
+identifier inference, r_id, GAE and the PPO/identifier update (synchronized timers), and the
+physics-only steps/s of the same randomized models (``step_physics`` alone with the same
+decimation, graph replay on CUDA). Prints a
 markdown table, the card's name, peak memory, and one line per configuration:
 
     summary: card=<gpu name without spaces> envs=<N> \
@@ -59,30 +60,16 @@ class _Timer:
 
 def physics_only(trainer: ActiveIdTrainer, steps: int) -> float:
     """Control steps/s of the backends alone (same models, same decimation, random targets, the
-    robots on the env's CUDA streams)."""
-    from activeid.robots.builder import SUBSTEPS
-
+    robots on the env's CUDA streams: ``LeggedEnv.step_physics`` without the rest of the step)."""
     env, dev = trainer.base_env, trainer.device
-    ctrls = []
-    for b in env.blocks:
-        sim, jr = b.backend, b.model.num_joints
-        q = env.q_nominal[b.rows, :jr] + env.action_scale[b.rows, None] * (
-            2 * torch.rand(sim.num_envs, jr, device=dev) - 1
-        )
-        ctrls.append(q.to(sim.device, sim.dtype))
-
-    def step_all() -> None:
-        # The env's own per-robot streams (overlapping robots on CUDA), as in LeggedEnv.step.
-        with env._physics_streams() as streams:
-            for b, c, stream in zip(env.blocks, ctrls, streams, strict=True):
-                with stream:
-                    b.backend.step(c, SUBSTEPS)
-
-    step_all()  # warm-up (graph capture)
+    target = env.q_nominal + env.action_scale[:, None] * (
+        2 * torch.rand(env.num_envs, env.max_joints, device=dev) - 1
+    )
+    env.step_physics(target)  # warm-up (graph capture)
     _sync(dev)
     t = time.perf_counter()
     for _ in range(steps):
-        step_all()
+        env.step_physics(target)
     _sync(dev)
     return env.num_envs * steps / (time.perf_counter() - t)
 
@@ -105,8 +92,8 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
 
     # Instrumented iteration: wrap the pieces with synchronized timers.
     timers = {k: _Timer(dev) for k in ("physics", "env", "inference", "reward", "gae", "update")}
-    for b in trainer.base_env.blocks:
-        b.backend.step = timers["physics"].wrap(b.backend.step)
+    # The whole decimated physics step of all robots (their streams overlap inside it).
+    trainer.base_env.step_physics = timers["physics"].wrap(trainer.base_env.step_physics)
     trainer.env.step_and_maybe_reset = timers["env"].wrap(trainer.env.step_and_maybe_reset)
     trainer.rollout_policy = timers["inference"].wrap(trainer.rollout_policy)
     trainer.base_env.refresh_pools()
@@ -114,6 +101,7 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     timers["reward"].wrap(trainer.reward)(batch)
     timers["gae"].wrap(trainer.advantages)(batch.clone())
     timers["update"].wrap(trainer.update)(batch)
+    del trainer.base_env.step_physics  # physics-only runs without the timer's synchronizations
     phys = physics_only(trainer, physics_steps)
     split = {k: v.total for k, v in timers.items()}
     split["glue"] = split["env"] - split["physics"]

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -507,15 +507,7 @@ class LeggedEnv(EnvBase):
         target = joint_targets(action, self.q_nominal, self.action_scale)
         # Joint velocities at the start of the step: the ones the last observation was built from.
         limits = torque_speed_limits(self._last_qd, self.max_torque, self.max_velocity)
-        with self._physics_streams() as streams:
-            for b, stream in zip(self.blocks, streams, strict=True):
-                with stream:
-                    sim, jr = b.backend, b.model.num_joints
-                    sim.write_fields(
-                        {"actuator_forcerange": limits[b.rows, :jr].to(sim.device, sim.dtype)},
-                        recompute=False,
-                    )
-                    sim.step(target[b.rows, :jr].to(sim.device, sim.dtype), SUBSTEPS)
+        self.step_physics(target, limits)
         self.prev_action = action
         self.step_count += 1
         overflow = torch.cat([b.backend.overflow.to(self.device) for b in self.blocks])
@@ -539,29 +531,47 @@ class LeggedEnv(EnvBase):
         out.set(keys.DONE, terminated | truncated)
         return out
 
-    @contextlib.contextmanager
-    def _physics_streams(self) -> Iterator[list[contextlib.AbstractContextManager]]:
-        """One stream context per robot block for its physics step.
+    def step_physics(self, target: torch.Tensor, limits: torch.Tensor | None = None) -> None:
+        """Advance every robot's simulator by one control step (``SUBSTEPS`` physics steps).
 
-        On CUDA with several robots, each robot's (small, latency-bound) simulator step runs on
-        its own CUDA stream, so the robots' graphs overlap instead of queueing one after the
-        other: the side streams wait for the work queued so far on the current stream, and the
-        current stream waits for all of them on exit (tensors of the current stream are only
-        freed after that, so no ``record_stream`` is needed). Elsewhere the contexts do nothing.
+        On CUDA with several robots, each robot's (small, latency-bound) simulator runs on its own
+        CUDA stream, so the robots' graphs overlap instead of queueing one after the other: the
+        side streams wait for the work queued so far on the current stream, and the current
+        stream waits for all of them before returning (tensors of the current stream are only
+        freed after that, so no ``record_stream`` is needed).
+
+        Args:
+            target: ``(N, J_max)`` joint position targets (padded columns are ignored).
+            limits: ``(N, J_max)`` actuator torque limits to write first, or None to keep them.
         """
+        streams = self._side_streams_for_step()
+        try:
+            for b, stream in zip(self.blocks, streams, strict=True):
+                with torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext():
+                    sim, jr = b.backend, b.model.num_joints
+                    if limits is not None:
+                        sim.write_fields(
+                            {"actuator_forcerange": limits[b.rows, :jr].to(sim.device, sim.dtype)},
+                            recompute=False,
+                        )
+                    sim.step(target[b.rows, :jr].to(sim.device, sim.dtype), SUBSTEPS)
+        finally:
+            if streams[0] is not None:
+                main = torch.cuda.current_stream(self.device)
+                for stream in streams:
+                    main.wait_stream(stream)
+
+    def _side_streams_for_step(self) -> list[torch.cuda.Stream | None]:
+        """One CUDA stream per robot, each made to wait for the current stream (CUDA with several
+        robots); otherwise ``None`` per robot (run on the current stream)."""
         if self.device.type != "cuda" or len(self.blocks) == 1:
-            yield [contextlib.nullcontext() for _ in self.blocks]
-            return
+            return [None] * len(self.blocks)
         if self._side_streams is None:
             self._side_streams = [torch.cuda.Stream(self.device) for _ in self.blocks]
         main = torch.cuda.current_stream(self.device)
-        for s in self._side_streams:
-            s.wait_stream(main)
-        try:
-            yield [torch.cuda.stream(s) for s in self._side_streams]
-        finally:
-            for s in self._side_streams:
-                main.wait_stream(s)
+        for stream in self._side_streams:
+            stream.wait_stream(main)
+        return list(self._side_streams)
 
     def _observe(
         self, nan_resets: torch.Tensor, overflow_resets: torch.Tensor, gathered: tuple | None = None
