@@ -153,6 +153,11 @@ def _constant_entries(td: TensorDictBase, candidates: Sequence) -> dict:
     return out
 
 
+def _over_time(value: torch.Tensor, steps: int) -> torch.Tensor:
+    """``(N, ...)`` -> an ``(N, steps, ...)`` view repeating it at every step (stride 0)."""
+    return value.unsqueeze(1).expand(-1, steps, *value.shape[1:])
+
+
 def _empty_rollout(step: TensorDictBase, steps: int) -> TensorDictBase:
     """An uninitialized ``(N, steps)`` tensordict with the entries of one ``(N,)`` step."""
     n = step.batch_size[0]
@@ -326,14 +331,13 @@ class ActiveIdTrainer:
                     buffer = _empty_rollout(td.exclude(*shared), steps)
                 for key, value in list(shared.items()):
                     if not _same_tensor(td.get(key), value):  # not shared after all: per step
-                        buffer.set(key, value.unsqueeze(1).expand(-1, steps, *value.shape[1:]))
-                        buffer.set(key, buffer.get(key).clone())
+                        buffer.set(key, _over_time(value, steps).clone())
                         del shared[key]
                 buffer[:, t] = td.exclude(*shared)
                 td = td_next
         self.carry = td
         for key, value in shared.items():
-            buffer.set(key, value.unsqueeze(1).expand(-1, steps, *value.shape[1:]))
+            buffer.set(key, _over_time(value, steps))
         return buffer
 
     # --------------------------------------------------------------------------------- update
