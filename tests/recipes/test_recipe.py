@@ -214,3 +214,26 @@ def test_collect_equals_stacked_steps_and_shares_constants():
     for key in (keys.JOINT_MASK, keys.NOMINAL_JOINT_DESCRIPTION, ("next", *keys.JOINT_MASK)):
         assert batch.get(key).stride(1) == 0, key
     assert batch.get(keys.JOINT_STATE).stride(1) != 0
+
+
+def test_collect_stores_per_step_an_entry_that_stops_being_shared():
+    """If an env hands out a new tensor for a 'constant' entry mid-rollout, the buffer keeps the
+    old value for the earlier steps and the new one afterwards."""
+    trainer = ActiveIdTrainer(load_cfg(CONFIG, [*TINY, "env.num_envs=2", "logger.backend=''"]))
+    env = trainer.base_env
+    step = trainer.env.step_and_maybe_reset
+    calls = []
+
+    def step_and_swap(td):
+        calls.append(None)
+        if len(calls) == 4:  # from the 4th step on: a new (doubled) nominal general description
+            env.nominal_general_desc = env.nominal_general_desc * 2
+        return step(td)
+
+    before = env.nominal_general_desc.clone()
+    trainer.env.step_and_maybe_reset = step_and_swap
+    batch = trainer.collect(6)
+    stored = batch.get(("next", *keys.NOMINAL_GENERAL_DESCRIPTION))
+    assert stored.stride(1) != 0
+    torch.testing.assert_close(stored[:, :3], before[:, None].expand(-1, 3, -1))
+    torch.testing.assert_close(stored[:, 3:], 2 * before[:, None].expand(-1, 3, -1))
