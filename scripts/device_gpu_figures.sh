@@ -9,12 +9,7 @@
 # Each step writes its table into $OUT as soon as it ends, so a call cut short still returns what
 # it measured (a shorter call limit just drops the last items). Then, in the next call,
 # scripts/device_train_eval.sh (issue 5).
-set -u
-. /tmp/site/env.sh
-bash scripts/device_install.sh >/dev/null 2>&1
-O=${OUT:-/tmp/out}; mkdir -p "$O"
-export PYTHONWARNINGS=ignore
-quiet() { grep -v "^Module \|^Warp \|^   " ; }
+. scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
 timeout 200 $tt --profile 2>&1 | grep -v "^Module \|^Warp " | tail -70 > "$O/train_4096.txt"

@@ -3,12 +3,7 @@
 # paper settings) for TRAIN_S seconds (default 340), then evaluate the checkpoint (active vs the
 # passive baselines). RESUME=path resumes from a portable checkpoint brought in by carry.
 #   bash scripts/device_train_eval.sh            # after the wheel calls
-set -u
-. /tmp/site/env.sh
-bash scripts/device_install.sh >/dev/null 2>&1
-O=${OUT:-/tmp/out}; mkdir -p "$O"
-export PYTHONWARNINGS=ignore
-quiet() { grep -v "^Module \|^Warp \|^   " ; }
+. scripts/device_prelude.sh
 TRAIN_S=${TRAIN_S:-340}
 EXTRA=${EXTRA:-}
 resume=${RESUME:+resume=$RESUME}
