@@ -439,19 +439,9 @@ class LeggedEnv(EnvBase):
         self.step_count.masked_fill_(mask[:, None], 0)
 
     # ------------------------------------------------------------------------ state snapshots
+    #: Per-env buffers that evolve: every embodiment target, plus the step state.
     _STATE_BUFFERS = (
-        "true_joint_phys",
-        "true_general_phys",
-        "true_joint_norm",
-        "true_general_norm",
-        "gt_total_mass",
-        "gt_com",
-        "gt_inertia",
-        "q_nominal",
-        "action_scale",
-        "max_torque",
-        "max_velocity",
-        "spawn_height",
+        *(name for _, name, _ in _TARGET_BUFFERS),
         "prev_action",
         "step_count",
         "_last_qd",
