@@ -91,7 +91,7 @@ class EvalResult:
 @torch.no_grad()
 def evaluate_method(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> EvalResult:
     """Run one method's networks on a fresh held-out env for one episode and record errors."""
-    from activeid.modules.identifier import predictions_to_physical
+    from activeid.modules.loss import physical_field_errors
 
     env = make_env_from_cfg(
         _with_envs(cfg, cfg.eval.num_embodiments * len(cfg.robots)), seed=cfg.eval.seed
@@ -103,19 +103,16 @@ def evaluate_method(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> E
     # its GRU state; the reward module evaluates the heads on the "next" observations).
     trainer.reward(traj)
     nxt = traj.get("next")
-    pj, pg = predictions_to_physical(
-        nxt.get(keys.PRED_JOINT), nxt.get(keys.PRED_GENERAL), nxt.get(keys.JOINT_MASK)
-    )
-    tj, tg = nxt.get(keys.TRUE_JOINT_PHYSICAL), nxt.get(keys.TRUE_GENERAL_PHYSICAL)
-    mask = nxt.get(keys.JOINT_MASK)[..., None].float()
-    errors = {}
-    for field, sl in JOINT_SLICES.items():
-        e = ((pj[..., sl] - tj[..., sl]).abs() * mask).sum((-1, -2)) / (
-            mask.sum((-1, -2)) * (sl.stop - sl.start)
-        ).clamp_min(1)
-        errors[field] = e.cpu()
-    for field, sl in GENERAL_SLICES.items():
-        errors[field] = (pg[..., sl] - tg[..., sl]).abs().mean(-1).cpu()
+    errors = {
+        field: e.cpu()
+        for field, e in physical_field_errors(
+            nxt.get(keys.PRED_JOINT),
+            nxt.get(keys.PRED_GENERAL),
+            nxt.get(keys.TRUE_JOINT_PHYSICAL),
+            nxt.get(keys.TRUE_GENERAL_PHYSICAL),
+            nxt.get(keys.JOINT_MASK),
+        ).items()
+    }
     done = traj.get(("next", keys.DONE))[..., 0]
     # A step is valid while no earlier step of the env ended an episode.
     valid = (done.long().cumsum(1) - done.long()) == 0

@@ -42,7 +42,6 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from activeid import distributed, keys
-from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
 from activeid.envs.legged_env import EnvCfg, LeggedEnv
 from activeid.randomization import RandomizationCfg
 
@@ -432,29 +431,24 @@ class ActiveIdTrainer:
     def robot_errors(self, batch: TensorDictBase) -> dict[str, float]:
         """Mean absolute identification error per robot and field (physical units), from the
         estimates after o_{t+1} over the batch."""
-        from activeid.modules.identifier import predictions_to_physical
+        from activeid.modules.loss import physical_field_errors
 
         nxt = batch.get("next")
-        pj, pg = predictions_to_physical(
-            nxt.get(keys.PRED_JOINT), nxt.get(keys.PRED_GENERAL), nxt.get(keys.JOINT_MASK)
+        errors = physical_field_errors(
+            nxt.get(keys.PRED_JOINT),
+            nxt.get(keys.PRED_GENERAL),
+            nxt.get(keys.TRUE_JOINT_PHYSICAL),
+            nxt.get(keys.TRUE_GENERAL_PHYSICAL),
+            nxt.get(keys.JOINT_MASK),
         )
-        tj, tg = nxt.get(keys.TRUE_JOINT_PHYSICAL), nxt.get(keys.TRUE_GENERAL_PHYSICAL)
-        mask = nxt.get(keys.JOINT_MASK)
         rid = batch.get(keys.ROBOT_ID)
         out = {}
         for r, name in enumerate(self.base_env.robot_names):
             sel = rid == r
             if not sel.any():
                 continue
-            m = mask[sel][..., None].float()
-            ej = ((pj[sel] - tj[sel]).abs() * m).sum(
-                dim=tuple(range(m.dim() - 1))
-            ) / m.sum().clamp_min(1)
-            eg = (pg[sel] - tg[sel]).abs().mean(dim=tuple(range(pg[sel].dim() - 1)))
-            for field, sl in JOINT_SLICES.items():
-                out[f"{name}/error_{field}"] = float(ej[sl].mean())
-            for field, sl in GENERAL_SLICES.items():
-                out[f"{name}/error_{field}"] = float(eg[sl].mean())
+            for field, e in errors.items():
+                out[f"{name}/error_{field}"] = float(e[sel].mean())
         return out
 
     def iteration_step(self) -> dict[str, float]:

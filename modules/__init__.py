@@ -18,7 +18,11 @@ from activeid.modules.identifier import (
     make_identifier,
     predictions_to_physical,
 )
-from activeid.modules.loss import IdentificationLoss, identification_errors
+from activeid.modules.loss import (
+    IdentificationLoss,
+    identification_errors,
+    physical_field_errors,
+)
 from activeid.modules.reward import IdentificationReward, identification_reward
 from activeid.modules.urma import (
     URMA,
@@ -49,5 +53,6 @@ __all__ = [
     "make_identifier",
     "make_urma_actor",
     "make_urma_critic",
+    "physical_field_errors",
     "predictions_to_physical",
 ]

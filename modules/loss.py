@@ -39,7 +39,7 @@ from activeid.descriptions import (
     JOINT_SLICES,
 )
 
-__all__ = ["IdentificationLoss", "identification_errors"]
+__all__ = ["IdentificationLoss", "identification_errors", "physical_field_errors"]
 
 _JOINT_NAMES = [f[0] for f in JOINT_FIELDS]
 _GENERAL_NAMES = [f[0] for f in GENERAL_FIELDS]
@@ -74,6 +74,42 @@ def identification_errors(
     l_joint = sq.sum((-1, -2)).unsqueeze(-1) / count.clamp_min(1.0)
     l_general = (pred_general - true_general).pow(2).mean(-1, keepdim=True)
     return l_joint, l_general
+
+
+@torch.no_grad()
+def physical_field_errors(
+    pred_joint: torch.Tensor,
+    pred_general: torch.Tensor,
+    true_joint_physical: torch.Tensor,
+    true_general_physical: torch.Tensor,
+    joint_mask: torch.Tensor,
+) -> dict[str, torch.Tensor]:
+    """Per-sample absolute identification error of every description field, in physical units.
+
+    Args:
+        pred_joint: ``(..., J, Dj)`` normalized joint prediction.
+        pred_general: ``(..., Dg)`` normalized general prediction.
+        true_joint_physical: ``(..., J, Dj)`` true joint description in physical units.
+        true_general_physical: ``(..., Dg)`` true general description in physical units.
+        joint_mask: ``(..., J)`` bool, True where the joint exists.
+
+    Returns:
+        Field name -> ``(...)`` error: joint fields averaged over the real joints and the field's
+        columns, general fields over their columns.
+    """
+    present = joint_mask.unsqueeze(-1)
+    mask = present.to(pred_joint.dtype)
+    joint_abs = torch.where(
+        present, (JOINT_NORMALIZER.denormalize(pred_joint) - true_joint_physical).abs(), 0.0
+    )
+    general_abs = (GENERAL_NORMALIZER.denormalize(pred_general) - true_general_physical).abs()
+    errors = {}
+    for name, sl in JOINT_SLICES.items():
+        width = sl.stop - sl.start
+        errors[name] = joint_abs[..., sl].sum((-1, -2)) / (mask.sum((-1, -2)) * width).clamp_min(1)
+    for name, sl in GENERAL_SLICES.items():
+        errors[name] = general_abs[..., sl].mean(-1)
+    return errors
 
 
 class IdentificationLoss(LossModule):
