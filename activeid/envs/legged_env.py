@@ -99,8 +99,8 @@ class _RobotBlock:
     pool: EmbodimentPool | None = None
     #: The robot's hinge ``qpos`` / ``qvel`` addresses on the env device (built once: a host ->
     #: device copy inside the step would wait for the GPU queue).
-    qpos_index: torch.Tensor | None = None
-    dof_index: torch.Tensor | None = None
+    qpos_index: torch.Tensor = field(init=False)
+    dof_index: torch.Tensor = field(init=False)
 
     def __post_init__(self) -> None:
         device = self.backend.device
