@@ -1,17 +1,18 @@
 #!/usr/bin/env bash
 # One GPU call (issue 5, and issue 6's long run when chained): train backend=warp (all four robots,
-# paper settings) for TRAIN_S seconds (default 340), then evaluate the checkpoint (active vs the
-# passive baselines). RESUME=path resumes from a portable checkpoint brought in by carry.
+# paper settings) for TRAIN_S seconds (default 300), then evaluate the checkpoint (active vs the
+# passive baselines, each identifier trained BASELINE_ITERS iterations, default 2) within EVAL_S
+# seconds (default 240). RESUME=path resumes from a portable checkpoint brought in by carry.
 #   bash scripts/device_train_eval.sh            # after the wheel calls
 . scripts/device_prelude.sh
-TRAIN_S=${TRAIN_S:-340}
+TRAIN_S=${TRAIN_S:-300}
 EXTRA=${EXTRA:-}
 resume=${RESUME:+resume=$RESUME}
 timeout -s TERM "$TRAIN_S" python3 recipes/ppo_active_id.py backend=warp logger.log_dir=/tmp/runs \
   logger.exp_name=gpu logger.progress_bar=false checkpoint.portable=true $resume $EXTRA 2>&1 | quiet | tail -12 > "$O/train_run.txt"
 cp /tmp/runs/gpu/weights.pt "$O/" 2>/dev/null  # portable checkpoint: resume= it in the next call
 cp /tmp/runs/gpu/scalars/steps_per_s.csv /tmp/runs/gpu/scalars/mse_joint.csv "$O/" 2>/dev/null
-timeout -s TERM 200 python3 recipes/evaluate.py checkpoint=/tmp/runs/gpu/checkpoint.pt out=/tmp/eval \
-  eval.num_embodiments=16 eval.baseline_iterations=${BASELINE_ITERS:-4} 2>&1 | quiet | tail -40 > "$O/eval.txt"
+timeout -s TERM "${EVAL_S:-240}" python3 recipes/evaluate.py checkpoint=/tmp/runs/gpu/checkpoint.pt out=/tmp/eval \
+  eval.num_embodiments=16 eval.baseline_iterations=${BASELINE_ITERS:-2} 2>&1 | quiet | tail -40 > "$O/eval.txt"
 cp /tmp/eval/final_errors.csv /tmp/eval/*.png "$O/" 2>/dev/null
 tail -n 30 "$O"/train_run.txt "$O"/eval.txt
