@@ -143,7 +143,8 @@ def train_baseline(cfg: DictConfig, method: str, progress: bool = False) -> Acti
 def write_report(
     results: list[EvalResult], out: Path, iterations: dict[str, int] | None = None
 ) -> str:
-    """Write the CSVs and the figure into ``out``; return the printed table.
+    """Write the CSVs and ``table.txt`` into ``out``; return the table (the figure is
+    :func:`write_figure`, drawn after the table is printed, so a run cut short keeps the table).
 
     Args:
         results: One :class:`EvalResult` per method.
@@ -192,11 +193,12 @@ def write_report(
             )
     table = "\n".join(lines)
     (out / "table.txt").write_text(table + "\n")
-    _figure(results, out / "identification_errors.png")
     return table
 
 
-def _figure(results: list[EvalResult], path: Path) -> None:
+def write_figure(results: list[EvalResult], path: Path) -> None:
+    """Bar chart like the paper's Fig. 2 (joint-level errors on top, general below, one column
+    per robot, one bar per method) at ``path`` (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from activeid.checkpoint import load_checkpoint
 from activeid.config import ConfigError, saved_cfg
-from activeid.evaluation import METHODS, evaluate_method, train_baseline, write_report
+from activeid.evaluation import METHODS, evaluate_method, train_baseline, write_figure, write_report
 from activeid.training import ActiveIdTrainer
 
 
@@ -66,7 +66,8 @@ def main(argv: list[str]) -> int:
         results.append(evaluate_method(trainer, cfg, method))
         print(f"evaluated {method}")
     table = write_report(results, out, budget)
-    print(table)
+    print(table, flush=True)
+    write_figure(results, out / "identification_errors.png")
     print(
         f"wrote {out}/table.txt, final_errors.csv, errors_over_time.csv, identification_errors.png"
     )

@@ -14,5 +14,5 @@ cp /tmp/runs/gpu/weights.pt "$O/" 2>/dev/null  # portable checkpoint: resume= it
 cp /tmp/runs/gpu/scalars/steps_per_s.csv /tmp/runs/gpu/scalars/mse_joint.csv "$O/" 2>/dev/null
 timeout -s TERM "${EVAL_S:-240}" python3 recipes/evaluate.py checkpoint=/tmp/runs/gpu/checkpoint.pt out=/tmp/eval \
   eval.num_embodiments=16 eval.baseline_iterations=${BASELINE_ITERS:-2} 2>&1 | quiet | tail -40 > "$O/eval.txt"
-cp /tmp/eval/final_errors.csv /tmp/eval/*.png "$O/" 2>/dev/null
+cp /tmp/eval/table.txt /tmp/eval/final_errors.csv /tmp/eval/*.png "$O/" 2>/dev/null
 tail -n 30 "$O"/train_run.txt "$O"/eval.txt
