@@ -20,8 +20,8 @@ for item in "${@:-split modules amp env tests}"; do
       amp)
         timeout 70 $tt amp=true 2>&1 | quiet | tail -7 > "$O/train_4096_amp.txt"
         timeout 70 $tt amp=true cudagraph_policy=true 2>&1 | quiet | tail -7 > "$O/train_4096_amp_graph.txt" ;;
-      env) timeout 60 python3 benchmarks/env_throughput.py --backend warp --device cuda --num-envs 4096 --pool-size 4096 --steps 40 --repeats 1 --no-rollout 2>&1 | quiet | tail -12 > "$O/env_pool.txt" ;;
-      tests) timeout 60 python3 -P -m pytest -m gpu --warp-device cuda -q tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py 2>&1 | quiet | tail -6 > "$O/gpu_tests.txt" ;;
+      env) timeout 150 python3 benchmarks/env_throughput.py --backend warp --device cuda --num-envs 4096 --pool-size 4096 --steps 40 --repeats 1 --no-rollout 2>&1 | quiet | tail -12 > "$O/env_pool.txt" ;;
+      tests) timeout 150 python3 -P -m pytest -m gpu --warp-device cuda -q tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py 2>&1 | quiet | tail -6 > "$O/gpu_tests.txt" ;;
       *) echo "unknown item: $it (split modules amp env tests)" >&2; exit 2 ;;
     esac
   done
