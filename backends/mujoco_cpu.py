@@ -30,9 +30,11 @@ _BAD_STATE_WARNINGS = [
 ]
 
 
-def _bad_state_count(d: mujoco.MjData) -> int:
-    # One read of the counters array (per-warning struct access costs a Python call each).
-    return int(d.warning.number[_BAD_STATE_WARNINGS].sum())
+def _bad_state_count(warning_number: np.ndarray) -> int:
+    """Bad-state warnings so far, from an ``MjData``'s ``warning.number`` array (a view kept by
+    the backend: reading the attribute again costs more than the sum)."""
+    a, b, c = _BAD_STATE_WARNINGS
+    return int(warning_number[a] + warning_number[b] + warning_number[c])
 
 
 class MujocoCpuBackend:
@@ -54,6 +56,12 @@ class MujocoCpuBackend:
         self.nq, self.nv, self.nu = mjmodel.nq, mjmodel.nv, mjmodel.nu
         self.models = [copy.copy(mjmodel) for _ in range(num_envs)]
         self.datas = [mujoco.MjData(m) for m in self.models]
+        # Per-env numpy views into MjData / MjModel memory (never reallocated), made once: every
+        # attribute read builds a new view, which costs more than the copy at a few hundred envs.
+        self._data_views = [
+            (d.ctrl, d.qpos, d.qvel, d.actuator_force, d.warning.number) for d in self.datas
+        ]
+        self._field_views: dict[str, list[np.ndarray]] = {}
         self._qpos = np.zeros((num_envs, self.nq))
         self._qvel = np.zeros((num_envs, self.nv))
         self._force = np.zeros((num_envs, self.nu))
@@ -100,13 +108,17 @@ class MujocoCpuBackend:
     def step(self, ctrl: torch.Tensor, n_substeps: int) -> None:
         """Hold ``ctrl`` ``(N, nu)`` for ``n_substeps`` physics steps in every env."""
         ctrl_np = ctrl.detach().cpu().numpy()
-        for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
-            d.ctrl[:] = ctrl_np[i]
-            before = _bad_state_count(d)
+        step = mujoco.mj_step
+        for i, (m, d, views) in enumerate(
+            zip(self.models, self.datas, self._data_views, strict=True)
+        ):
+            d_ctrl, d_qpos, d_qvel, d_force, warnings = views
+            d_ctrl[:] = ctrl_np[i]
+            before = _bad_state_count(warnings)
             for _ in range(n_substeps):
-                mujoco.mj_step(m, d)
-            self._qpos[i], self._qvel[i], self._force[i] = d.qpos, d.qvel, d.actuator_force
-            if _bad_state_count(d) != before:
+                step(m, d)
+            self._qpos[i], self._qvel[i], self._force[i] = d_qpos, d_qvel, d_force
+            if _bad_state_count(warnings) != before:
                 self._qpos[i] = np.nan
 
     def write_fields(
@@ -124,13 +136,20 @@ class MujocoCpuBackend:
         # One conversion per field for the whole batch: per-env tensor->numpy calls dominate
         # otherwise.
         batch = {name: value.detach().cpu().numpy() for name, value in fields.items()}
+        views = {name: self._model_field_views(name) for name in batch}
         for k, i in enumerate(ids):
-            m = self.models[i]
             write_model_fields(
-                {name: getattr(m, name) for name in batch}, {n: v[k] for n, v in batch.items()}
+                {name: v[i] for name, v in views.items()}, {n: v[k] for n, v in batch.items()}
             )
             if recompute:
-                mujoco.mj_setConst(m, self.datas[i])
+                mujoco.mj_setConst(self.models[i], self.datas[i])
+
+    def _model_field_views(self, name: str) -> list[np.ndarray]:
+        """Every env's ``MjModel`` array ``name`` (views, made on first use)."""
+        views = self._field_views.get(name)
+        if views is None:
+            views = self._field_views[name] = [getattr(m, name) for m in self.models]
+        return views
 
     def read_field(self, name: str) -> torch.Tensor:
         """``(N, *shape)`` a copy of one model field over all envs."""
