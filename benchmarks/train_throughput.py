@@ -28,6 +28,7 @@ from typing import Any
 
 import torch
 
+from activeid.actuation import joint_targets
 from activeid.config import load_cfg
 from activeid.training import ActiveIdTrainer
 
@@ -62,9 +63,8 @@ def physics_only(trainer: ActiveIdTrainer, steps: int) -> float:
     """Control steps/s of the backends alone (same models, same decimation, random targets, the
     robots on the env's CUDA streams: ``LeggedEnv.step_physics`` without the rest of the step)."""
     env, dev = trainer.base_env, trainer.device
-    target = env.q_nominal + env.action_scale[:, None] * (
-        2 * torch.rand(env.num_envs, env.max_joints, device=dev) - 1
-    )
+    action = 2 * torch.rand(env.num_envs, env.max_joints, device=dev) - 1
+    target = joint_targets(action, env.q_nominal, env.action_scale)
     env.step_physics(target)  # warm-up (graph capture)
     _sync(dev)
     t = time.perf_counter()

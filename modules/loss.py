@@ -39,6 +39,8 @@ from activeid.descriptions import (
     JOINT_SLICES,
 )
 
+from .identifier import predictions_to_physical
+
 __all__ = ["IdentificationLoss", "identification_errors", "physical_field_errors"]
 
 _JOINT_NAMES = [f[0] for f in JOINT_FIELDS]
@@ -99,10 +101,9 @@ def physical_field_errors(
     """
     present = joint_mask.unsqueeze(-1)
     mask = present.to(pred_joint.dtype)
-    joint_abs = torch.where(
-        present, (JOINT_NORMALIZER.denormalize(pred_joint) - true_joint_physical).abs(), 0.0
-    )
-    general_abs = (GENERAL_NORMALIZER.denormalize(pred_general) - true_general_physical).abs()
+    phys_joint, phys_general = predictions_to_physical(pred_joint, pred_general)
+    joint_abs = torch.where(present, (phys_joint - true_joint_physical).abs(), 0.0)
+    general_abs = (phys_general - true_general_physical).abs()
     errors = {}
     for name, sl in JOINT_SLICES.items():
         width = sl.stop - sl.start
