@@ -1,10 +1,15 @@
 #!/usr/bin/env bash
-# On the GPU machine (after shared/device's wheel install): put this checkout on the path with the
-# same layout as `pip install .` (activeid, activeid.backends, activeid.modules) without building.
+# On the GPU machine: put this checkout into TARGET (default /tmp/site, the wheel install of
+# shared/device) with the same layout as `pip install .` (activeid, activeid.backends,
+# activeid.modules), without building. With the default target it also checks the full stack
+# imports.   bash scripts/device_install.sh [TARGET]
 set -euo pipefail
-. /tmp/site/env.sh
-rm -rf /tmp/site/activeid
-cp -r activeid /tmp/site/activeid
-cp -r backends /tmp/site/activeid/backends
-cp -r modules /tmp/site/activeid/modules
-python3 -c "import activeid.backends.mujoco_warp, activeid.modules; print('activeid ok')"
+target=${1:-/tmp/site}
+rm -rf "$target/activeid"
+cp -r activeid "$target/activeid"
+cp -r backends "$target/activeid/backends"
+cp -r modules "$target/activeid/modules"
+if [ $# -eq 0 ]; then
+  . /tmp/site/env.sh
+  python3 -c "import activeid.backends.mujoco_warp, activeid.modules; print('activeid ok')"
+fi

@@ -5,8 +5,7 @@
 set -u
 R=$PWD
 python3 -m pip install -q --no-index --no-deps --target /tmp/s2 .mw/*.whl >/dev/null 2>&1
-rm -rf /tmp/s2/activeid && cp -r activeid /tmp/s2/activeid
-cp -r backends /tmp/s2/activeid/backends && cp -r modules /tmp/s2/activeid/modules
+bash scripts/device_install.sh /tmp/s2
 export PYTHONPATH=/tmp/s2 PYTHONWARNINGS=ignore
 O=${OUT:-/tmp/out}; mkdir -p "$O"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$O/card.txt"
