@@ -20,6 +20,7 @@ from activeid.envs.legged_env import EnvOptions
 from activeid.randomization import RandomizationCfg
 
 BACKENDS = ("mujoco", "warp")
+RECURRENT_BACKENDS = ("pad", "triton", "scan", "auto")
 
 
 class ConfigError(ValueError):
@@ -58,6 +59,10 @@ class IdentifierCfg:
     encoder_hidden: int = 256
     gru_hidden: int = 256
     decoder_hidden: int = 128
+    recurrent_backend: str = "pad"
+    """TorchRL ``GRUModule`` backend for the update's sequence replay: ``pad`` (cuDNN over
+    segments split at resets; waits for the GPU once per minibatch to size them), ``triton``
+    (CUDA only: one kernel that resets in place, no host wait), ``scan`` or ``auto``."""
 
 
 @dataclass
@@ -162,6 +167,11 @@ class ExperimentCfg:
     """On CUDA, replay the rollout policy (identifier encoder + GRU step, URMA actor, action
     sampling) as one CUDA graph per step (``tensordict.nn.CudaGraphModule``): one launch instead of
     hundreds. Ignored on CPU."""
+    update_cudagraph: bool = False
+    """On CUDA, replay each PPO + identification minibatch step (losses, backward, gradient
+    clipping, Adam) as one CUDA graph (``tensordict.nn.CudaGraphModule``; Adam runs with
+    ``capturable=True`` and a tensor learning rate). Needs a GRU backend that sizes nothing on the
+    host (``identifier.recurrent_backend=triton`` or ``scan``). Ignored on CPU."""
     tf32: bool = True
     """On CUDA, let float32 matrix products use TensorFloat-32 tensor cores (10-bit mantissa
     inputs, float32 accumulation; ``torch.set_float32_matmul_precision("high")``). No effect on
@@ -230,6 +240,17 @@ def validate(cfg: DictConfig) -> None:
     for name, value in positive.items():
         if value <= 0:
             raise ConfigError(f"{name}={value} must be > 0")
+    if cfg.identifier.recurrent_backend not in RECURRENT_BACKENDS:
+        raise ConfigError(
+            f"identifier.recurrent_backend={cfg.identifier.recurrent_backend!r}; choose one of: "
+            f"{', '.join(RECURRENT_BACKENDS)}"
+        )
+    if cfg.update_cudagraph and cfg.identifier.recurrent_backend in ("pad", "auto"):
+        raise ConfigError(
+            "update_cudagraph=true needs identifier.recurrent_backend=triton or scan: the pad "
+            "backend splits the sequences at resets with shapes read on the host, which a CUDA "
+            "graph cannot replay"
+        )
     if cfg.logger.backend not in ("csv", "tensorboard", ""):
         raise ConfigError(
             f"logger.backend={cfg.logger.backend!r}; choose csv, tensorboard or '' (none)"

@@ -99,6 +99,7 @@ def make_networks(cfg: DictConfig) -> tuple[Any, Any, Any]:
         embed_dim=i.encoder_hidden,
         hidden_size=i.gru_hidden,
         decoder_hidden=i.decoder_hidden,
+        recurrent_backend=i.get("recurrent_backend", "pad"),
     )
     return actor, critic, identifier
 
@@ -129,6 +130,10 @@ def compile_networks(actor: Any, critic: Any, identifier: Any) -> None:
     (cuDNN); its per-step encoder and heads are compiled."""
     for body in _network_bodies(actor, critic, identifier):
         body.compile()
+
+
+_PPO_DIAGNOSTICS = ("kl_approx", "clip_fraction", "entropy", "explained_variance")
+"""ClipPPOLoss outputs logged beside its ``loss_*`` entries."""
 
 
 def _same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
@@ -246,8 +251,18 @@ class ActiveIdTrainer:
         if actions == "policy":
             params += list(self.actor.parameters()) + list(self.critic.parameters())
         self.params = params
+        cuda = self.device.type == "cuda"
+        # A captured step reads the learning rate from a device tensor, so annealing needs no
+        # recapture; Adam must then keep its step counts on the device too (capturable).
+        graph_update = bool(cfg.update_cudagraph and cuda)
+        lr = torch.tensor(cfg.optim.lr, device=self.device) if graph_update else cfg.optim.lr
         # One fused kernel for the whole Adam step on CUDA (same update as the per-tensor loop).
-        self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, fused=self.device.type == "cuda")
+        self.optimizer = torch.optim.Adam(params, lr=lr, fused=cuda, capturable=graph_update)
+        self._graph_step = None
+        if graph_update:
+            from tensordict.nn import CudaGraphModule
+
+            self._graph_step = CudaGraphModule(self._minibatch_losses, warmup=3)
         n, t = cfg.env.num_envs, cfg.collector.rollout_steps
         self.frames_per_iteration = n * t  # over all ranks: env.num_envs is the total
         self.total_iterations = max(1, cfg.collector.total_frames // self.frames_per_iteration)
@@ -365,13 +380,12 @@ class ActiveIdTrainer:
         diagnostics. ``perms``: one permutation of the ``N`` env rows per epoch (default: drawn
         with ``torch.randperm``); minibatch ``k`` is chunk ``k`` of it, on every rank."""
         cfg = self.cfg
-        for group in self.optimizer.param_groups:
-            group["lr"] = self._lr()
+        self._set_lr(self._lr())
         if self.actions == "policy":
             self.advantages(batch)
         # Only what the losses read goes into the minibatches: the rollout also holds the
         # "next" step, physical targets and ground truth, several times the size.
-        batch = batch.select(*self._update_keys(), strict=False)
+        batch = batch.select(*self.update_keys(), strict=False)
         n = batch.shape[0]
         groups = min(cfg.loss.num_minibatches, n)
         # Summed on the device and read once at the end: a host read per minibatch would stall
@@ -384,40 +398,60 @@ class ActiveIdTrainer:
             else:
                 perm = perms[epoch].to(self.device)
             for idx in perm.chunk(groups):
-                sub = batch[idx]
-                losses = self.id_loss(sub)
-                total = cfg.loss.identification_coef * losses["loss_identification"]
-                if self.actions == "policy":
-                    flat = sub.reshape(-1)
-                    if cfg.loss.normalize_advantage and self.world_size > 1:
-                        adv = self.ppo_loss.tensor_keys.advantage
-                        flat.set(adv, distributed.standardize(flat.get(adv)))
-                    ppo = self.ppo_loss(flat)
-                    total = total + sum(v for k, v in ppo.items() if k.startswith("loss_"))
-                    losses.update(
-                        ppo.select(
-                            *[
-                                k
-                                for k in ppo.keys()
-                                if k.startswith("loss_")
-                                or k
-                                in ("kl_approx", "clip_fraction", "entropy", "explained_variance")
-                            ]
-                        )
-                    )
-                self.optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                distributed.all_reduce_grads(self.params)  # mean over ranks (no-op in one process)
-                grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.optim.max_grad_norm)
-                self.optimizer.step()
+                losses = self.minibatch_step(batch[idx])
                 for k, v in losses.items():
-                    sums[k] = sums.get(k, 0.0) + v.detach().float().mean()
-                sums["grad_norm"] = sums.get("grad_norm", 0.0) + grad_norm.detach().float()
+                    sums[k] = sums.get(k, 0.0) + v
                 count += 1
         values = torch.stack(list(sums.values())).div(count).tolist()
         return dict(zip(sums, values, strict=True))
 
-    def _update_keys(self) -> list:
+    def _set_lr(self, lr: float) -> None:
+        for group in self.optimizer.param_groups:
+            if isinstance(group["lr"], torch.Tensor):
+                group["lr"].fill_(lr)  # in place: a captured update reads this tensor
+            else:
+                group["lr"] = lr
+
+    def minibatch_step(self, sub: TensorDictBase) -> dict[str, torch.Tensor]:
+        """One gradient step on a minibatch of whole env sequences ``(n, T)`` (holding the
+        :meth:`update_keys` entries, advantages included); returns its detached 0-d loss
+        diagnostics, left on the device. With ``update_cudagraph`` the step is a CUDA-graph
+        replay (after three eager warm-up steps); a failed capture falls back to eager steps with
+        a warning."""
+        if self._graph_step is not None:
+            try:
+                return dict(self._graph_step(sub).items())
+            except (RuntimeError, ValueError) as err:  # capture failed, or a minibatch's shape
+                warnings.warn(
+                    f"CUDA-graph capture of the update step failed ({err}); running it eagerly",
+                    stacklevel=2,
+                )
+                self._graph_step = None
+        return dict(self._minibatch_losses(sub).items())
+
+    def _minibatch_losses(self, sub: TensorDictBase) -> TensorDictBase:
+        cfg = self.cfg
+        losses = self.id_loss(sub)
+        total = cfg.loss.identification_coef * losses["loss_identification"]
+        if self.actions == "policy":
+            flat = sub.reshape(-1)
+            if cfg.loss.normalize_advantage and self.world_size > 1:
+                adv = self.ppo_loss.tensor_keys.advantage
+                flat.set(adv, distributed.standardize(flat.get(adv)))
+            ppo = self.ppo_loss(flat)
+            total = total + sum(v for k, v in ppo.items() if k.startswith("loss_"))
+            kept = [k for k in ppo.keys() if k.startswith("loss_") or k in _PPO_DIAGNOSTICS]
+            losses.update(ppo.select(*kept))
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        distributed.all_reduce_grads(self.params)  # mean over ranks (no-op in one process)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.optim.max_grad_norm)
+        self.optimizer.step()
+        out = {k: v.detach().float().mean() for k, v in losses.items()}
+        out["grad_norm"] = grad_norm.detach().float()
+        return TensorDict(out, batch_size=[], device=self.device)
+
+    def update_keys(self) -> list:
         """Rollout keys the PPO and identification losses read once GAE has run."""
         wanted = list(self.id_loss.in_keys)
         if self.actions == "policy":
@@ -531,7 +565,13 @@ class ActiveIdTrainer:
         self.identifier.load_state_dict(state["identifier"])
         if networks_only:
             return
+        lr = [g["lr"] for g in self.optimizer.param_groups]
         self.optimizer.load_state_dict(state["optimizer"])
+        # The learning rate keeps this run's form whatever the checkpoint's: the tensor that a
+        # captured update reads, or a float.
+        for group, own in zip(self.optimizer.param_groups, lr, strict=True):
+            value = float(group["lr"])
+            group["lr"] = own.fill_(value) if isinstance(own, torch.Tensor) else value
         self.iteration, self.frames = int(state["iteration"]), int(state["frames"])
         # Checkpoints from before multi-process training hold one rank's part at the top level.
         legacy = ("torch_rng", "cuda_rng", "env", "carry")

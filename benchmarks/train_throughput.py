@@ -153,6 +153,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--iterations", type=int, default=2, help="timed iterations (after one warm-up)")
     p.add_argument("--physics-steps", type=int, default=50)
     p.add_argument(
+        "--minibatch-envs",
+        type=int,
+        default=None,
+        help="env sequences per minibatch: loss.num_minibatches = envs / this, per env count "
+        "(the paper's 4096 envs / 16 minibatches is 256); default: the recipe's num_minibatches",
+    )
+    p.add_argument(
         "--profile",
         action="store_true",
         help="profile one iteration at the first env count (torch.profiler), print its top ops",
@@ -173,6 +180,11 @@ def main(argv: Sequence[str] | None = None) -> None:
             f"env.num_envs={n}",
             "logger.backend=''",
             "logger.progress_bar=false",
+            *(
+                [f"loss.num_minibatches={max(1, n // args.minibatch_envs)}"]
+                if args.minibatch_envs
+                else []
+            ),
             *args.overrides,
         ]
         first_cfg_args = first_cfg_args or cfg_args

@@ -138,6 +138,21 @@ def test_load_cfg_merges_backend_overlay_and_cli() -> None:
         load_cfg(CONFIG, ["randomization.size_scale=[1.2,0.8]"])
 
 
+@pytest.mark.parametrize(
+    ("items", "message"),
+    [
+        (["identifier.recurrent_backend=lstm"], "recurrent_backend"),
+        (["update_cudagraph=true"], "update_cudagraph=true needs"),
+    ],
+)
+def test_update_settings_are_validated(items: list[str], message: str) -> None:
+    """An unknown GRU backend, or a CUDA-graph update over the pad backend (whose segment shapes
+    come from the host), is a configuration error."""
+    with pytest.raises(ConfigError, match=message):
+        load_cfg(CONFIG, items)
+    load_cfg(CONFIG, ["update_cudagraph=true", "identifier.recurrent_backend=scan"])
+
+
 def test_portable_checkpoint_resumes_networks_with_fresh_envs(tmp_path: Path) -> None:
     """A portable checkpoint (no env state) restores networks, optimizer and counters and then
     continues with fresh envs; it is much smaller than the full checkpoint."""

@@ -1,0 +1,200 @@
+"""Cost of one PPO + identification minibatch step, variant against variant, on one rollout.
+
+At paper settings the update (10 epochs x 16 minibatches of 256 whole env sequences x 128 steps)
+takes most of an iteration, so this benchmark looks at it alone. It builds the env once, collects
+one rollout with the plain trainer (r_id and GAE included), then, for each variant (recipe
+``key=value`` items, e.g. ``amp=true compile=true``), builds a trainer on the same env and times
+``ActiveIdTrainer.minibatch_step`` (losses, backward, gradient clipping, Adam) on the same
+minibatches, after warm-up steps (compilation, autotuning, allocator):
+
+* ``wall ms``: synchronized time per minibatch;
+* ``host ms``: time until the Python calls return, before the final synchronization. When it is
+  close to ``wall ms`` the GPU waits for the host (launch overhead or a host synchronization inside
+  the step); when it is much smaller, the GPU is the limit;
+* ``update s/iter``: ``wall ms`` x epochs x minibatches of the configuration, and the end-to-end
+  steps/s that an iteration could reach if collection took no time (``frames / update s``);
+* peak memory of the variant's steps and the mean identification loss (same data for every
+  variant, so the column shows that the variants compute the same thing).
+
+    python benchmarks/update_throughput.py                                    # GPU, warp, 4096 envs
+    python benchmarks/update_throughput.py --variants "" "amp=true" --profile
+    python benchmarks/update_throughput.py --backend mujoco --device cpu --num-envs 8 \\
+        --rollout-steps 16 --steps 2 --warmup 1 --variants "" "identifier.recurrent_backend=scan"
+
+Each results file ends with one line per variant:
+``summary: card=<gpu> envs=<N> variant=<items> minibatch_ms=<x> host_ms=<y>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from activeid.config import load_cfg
+from activeid.training import ActiveIdTrainer, make_env_from_cfg
+
+CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "ppo_active_id.yaml"
+DEFAULT_VARIANTS = (
+    "",
+    "identifier.recurrent_backend=triton",
+    "identifier.recurrent_backend=scan",
+    "amp=true",
+    "update_cudagraph=true identifier.recurrent_backend=triton",
+    "amp=true update_cudagraph=true identifier.recurrent_backend=triton",
+    "compile=true",
+    "amp=true compile=true update_cudagraph=true identifier.recurrent_backend=triton",
+)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _minibatches(batch, groups: int, count: int, seed: int) -> list:
+    """``count`` minibatches of whole env sequences, as the update cuts them (chunks of a
+    permutation of the env rows; further epochs' permutations when ``count`` exceeds one epoch)."""
+    gen = torch.Generator().manual_seed(seed)
+    out = []
+    while len(out) < count:
+        perm = torch.randperm(batch.shape[0], generator=gen).to(batch.device)
+        out += [batch[idx] for idx in perm.chunk(groups)]
+    return out[:count]
+
+
+def time_variant(
+    cfg_args: list[str], env, batch, minibatches: list, warmup: int, profile: bool
+) -> dict[str, float]:
+    """Build a trainer for ``cfg_args`` on ``env`` and time its minibatch steps."""
+    trainer = ActiveIdTrainer(load_cfg(CONFIG, cfg_args), env=env)
+    dev = trainer.device
+    for sub in minibatches[:warmup]:
+        trainer.minibatch_step(sub.clone())
+    _sync(dev)
+    timed = [sub.clone() for sub in minibatches[warmup:]]
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(dev)
+    losses = []
+    t0 = time.perf_counter()
+    for sub in timed:
+        losses.append(trainer.minibatch_step(sub)["loss_identification"])
+    host = time.perf_counter() - t0
+    _sync(dev)
+    wall = time.perf_counter() - t0
+    if profile:
+        _profile(trainer, timed[: min(4, len(timed))])
+    cfg = trainer.cfg
+    steps_per_update = cfg.loss.ppo_epochs * cfg.loss.num_minibatches
+    return {
+        "wall_ms": 1e3 * wall / len(timed),
+        "host_ms": 1e3 * host / len(timed),
+        "update_s": wall / len(timed) * steps_per_update,
+        "frames": cfg.env.num_envs * cfg.collector.rollout_steps,
+        "peak_gib": torch.cuda.max_memory_allocated(dev) / 2**30 if dev.type == "cuda" else 0.0,
+        "loss_id": float(torch.stack(losses).mean()),
+    }
+
+
+def _profile(trainer: ActiveIdTrainer, minibatches: list, rows: int = 30) -> None:
+    """Print the ops with the most device (CUDA) or CPU time over ``minibatches`` steps, and how
+    busy the device was."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cuda = trainer.device.type == "cuda"
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    _sync(trainer.device)
+    t0 = time.perf_counter()
+    with profile(activities=activities) as prof:
+        for sub in minibatches:
+            trainer.minibatch_step(sub)
+        _sync(trainer.device)
+    wall = time.perf_counter() - t0
+    averages = prof.key_averages()
+    sort = "self_device_time_total" if cuda else "self_cpu_time_total"
+    print(f"\nprofile of {len(minibatches)} minibatch steps, sorted by {sort}:")
+    print(averages.table(sort_by=sort, row_limit=rows, max_name_column_width=60))
+    launches = sum(e.count for e in averages if e.key in ("cudaLaunchKernel", "cuLaunchKernel"))
+    if cuda:
+        busy = sum(e.self_device_time_total for e in averages) / 1e6
+        print(
+            f"device busy {busy:.3f} s of {wall:.3f} s profiled wall ({busy / wall:.0%}); "
+            f"{launches / len(minibatches):.0f} kernel launches per minibatch"
+        )
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Parse options, run the variants, print the table and summary lines."""
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--backend", default="warp", choices=("mujoco", "warp"))
+    p.add_argument("--device", default=None)
+    p.add_argument("--num-envs", type=int, default=4096)
+    p.add_argument("--rollout-steps", type=int, default=None, help="default: the recipe's")
+    p.add_argument("--steps", type=int, default=16, help="timed minibatch steps per variant")
+    p.add_argument("--warmup", type=int, default=4, help="untimed minibatch steps first")
+    p.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS))
+    p.add_argument("--profile", action="store_true", help="torch.profiler table per variant")
+    p.add_argument("overrides", nargs="*", help="recipe key=value items for every variant")
+    args = p.parse_args(argv)
+    device = args.device or ("cuda" if args.backend == "warp" else "cpu")
+    card = torch.cuda.get_device_name(0) if device.startswith("cuda") else "cpu"
+    print(f"card: {card} | backend: {args.backend} | torch {torch.__version__}")
+    base = [
+        f"backend={args.backend}",
+        f"device={device}",
+        f"env.num_envs={args.num_envs}",
+        "logger.backend=''",
+        "logger.progress_bar=false",
+        *([f"collector.rollout_steps={args.rollout_steps}"] if args.rollout_steps else []),
+        *args.overrides,
+    ]
+    cfg = load_cfg(CONFIG, base)
+    env = make_env_from_cfg(cfg)
+    collector = ActiveIdTrainer(cfg, env=env)
+    batch = collector.collect(cfg.collector.rollout_steps)
+    collector.reward(batch)
+    collector.advantages(batch)
+    batch = batch.select(*collector.update_keys(), strict=False)
+    groups = min(cfg.loss.num_minibatches, batch.shape[0])
+    minibatches = _minibatches(batch, groups, args.warmup + args.steps, cfg.seed)
+    del collector
+    print(
+        f"minibatch: {minibatches[0].shape[0]} env sequences x {batch.shape[1]} steps; "
+        f"{cfg.loss.ppo_epochs} epochs x {groups} minibatches per update"
+    )
+    rows = []
+    for variant in args.variants:
+        items = variant.split()
+        try:
+            r = time_variant(base + items, env, batch, minibatches, args.warmup, args.profile)
+        except Exception as err:  # a variant this machine cannot run (e.g. no triton)
+            print(f"  variant {variant or 'eager'!r} failed: {type(err).__name__}: {err}")
+            continue
+        rows.append((variant or "eager", r))
+        print(f"  {variant or 'eager'}: {r['wall_ms']:.1f} ms per minibatch", flush=True)
+    print(
+        "\n| variant | wall ms / minibatch | host ms / minibatch | update s / iteration "
+        "| steps/s bound by the update | peak GiB | mean loss_identification |"
+    )
+    print("|---|" + " ---: |" * 6)
+    for name, r in rows:
+        print(
+            f"| {name} | {r['wall_ms']:.1f} | {r['host_ms']:.1f} | {r['update_s']:.2f} "
+            f"| {r['frames'] / r['update_s']:,.0f} | {r['peak_gib']:.1f} | {r['loss_id']:.5f} |"
+        )
+    print()
+    card_id = "".join(card.split())
+    for name, r in rows:
+        print(
+            f"summary: card={card_id} envs={args.num_envs} variant={name.replace(' ', ',')} "
+            f"minibatch_ms={r['wall_ms']:.2f} host_ms={r['host_ms']:.2f}"
+        )
+
+
+if __name__ == "__main__":
+    main()

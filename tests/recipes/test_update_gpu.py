@@ -1,0 +1,78 @@
+"""GPU checks of the update step (on the device: ``pytest -m gpu``; skipped without CUDA): the
+CUDA-graph minibatch step against the eager one, and TorchRL's triton GRU backend against cuDNN."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from activeid.config import load_cfg
+from activeid.training import ActiveIdTrainer
+
+pytestmark = [
+    pytest.mark.gpu,
+    pytest.mark.warp,
+    pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"),
+]
+
+CONFIG = Path(__file__).resolve().parents[2] / "recipes" / "configs" / "ppo_active_id.yaml"
+SMALL = [
+    "backend=warp",
+    "device=cuda",
+    "env.num_envs=8",
+    "env.pool_size=16",
+    "env.pool_refresh=4",
+    "collector.rollout_steps=16",
+    "loss.ppo_epochs=1",
+    "loss.num_minibatches=2",
+    "logger.backend=''",
+    "logger.progress_bar=false",
+]
+
+
+def _trainer(*extra: str) -> ActiveIdTrainer:
+    return ActiveIdTrainer(load_cfg(CONFIG, [*SMALL, *extra]))
+
+
+def _update_batch(trainer: ActiveIdTrainer):
+    batch = trainer.collect(trainer.cfg.collector.rollout_steps)
+    trainer.reward(batch)
+    trainer.advantages(batch)
+    return batch.select(*trainer.update_keys(), strict=False)
+
+
+def test_graph_update_steps_match_eager_steps_and_read_the_lr() -> None:
+    """Six minibatch steps replayed from a CUDA graph (three warm-up, capture, replays) give the
+    eager steps' losses and parameters; the replay reads the learning rate set after capture."""
+    eager = _trainer("identifier.recurrent_backend=triton")
+    graph = _trainer("identifier.recurrent_backend=triton", "update_cudagraph=true")
+    for a, b in zip(eager.params, graph.params, strict=True):
+        assert torch.equal(a, b)  # same seed, same initial weights
+    batch = _update_batch(eager)
+    subs = [batch[:4], batch[4:]] * 3
+    loss_eager = torch.stack([eager.minibatch_step(s.clone())["loss_identification"] for s in subs])
+    loss_graph = torch.stack([graph.minibatch_step(s.clone())["loss_identification"] for s in subs])
+    assert graph._graph_step is not None, "the capture failed and the step fell back to eager"
+    torch.testing.assert_close(loss_graph, loss_eager, rtol=1e-4, atol=1e-6)
+    for a, b in zip(eager.params, graph.params, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+    before = [p.detach().clone() for p in graph.params]
+    graph._set_lr(0.0)
+    graph.minibatch_step(subs[0].clone())
+    for p, q in zip(graph.params, before, strict=True):
+        assert torch.equal(p, q)
+
+
+def test_triton_gru_backend_matches_cudnn_pad_backend() -> None:
+    """The identification loss over rollout sequences (with resets inside them) is the same with
+    TorchRL's triton GRU kernel as with cuDNN over the split-and-padded segments."""
+    pad = _trainer("env.episode_length_s=0.1")  # 5-step episodes: resets inside every sequence
+    triton = _trainer("env.episode_length_s=0.1", "identifier.recurrent_backend=triton")
+    batch = _update_batch(pad)
+    assert batch["is_init"][:, 1:].any()
+    with torch.no_grad():
+        loss_pad = pad.id_loss(batch)["loss_identification"]
+        loss_triton = triton.id_loss(batch)["loss_identification"]
+    torch.testing.assert_close(loss_triton, loss_pad, rtol=1e-3, atol=1e-6)
