@@ -41,10 +41,10 @@ CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "ppo_acti
 DEFAULT_VARIANTS = (
     "",
     "identifier.recurrent_backend=triton",
-    "identifier.recurrent_backend=scan",
-    "amp=true",
     "update_cudagraph=true identifier.recurrent_backend=triton",
     "amp=true update_cudagraph=true identifier.recurrent_backend=triton",
+    "amp=true",
+    "identifier.recurrent_backend=scan",
     "compile=true",
     "amp=true compile=true update_cudagraph=true identifier.recurrent_backend=triton",
 )
