@@ -4,9 +4,12 @@
 # Items (all of them, in this order, when none is named):
 #   split    issue 6: a paper-scale iteration at 4096 envs, its time split, then a torch.profiler
 #            table of one such iteration (the table comes back even if the profile is cut short);
-#   update   issue 6: one minibatch step of the update, variant against variant (update_throughput.py);
+#   base     issue 6: the split of a paper-scale iteration at 4096 envs, without the profile;
+#   update   issue 6: one minibatch step of the update, variant against variant (update_throughput.py;
+#            $VARIANTS, if set, names them: VARIANTS='"" "amp=true"');
 #   fast     issue 6: the iteration with the fast update (bf16, CUDA-graph update step on the triton
-#            GRU, CUDA-graph rollout policy) at 4096, 8192 and 16384 envs (split and peak memory);
+#            GRU, CUDA-graph rollout policy) at $FAST_ENVS envs (default 4096 8192 16384; minibatches
+#            of 256 envs), with the split and peak memory;
 #   memory   issue 6: the split and peak memory at 8192 and 16384 envs (minibatches of 256 envs);
 #   modules  issue 4: the modules with and without torch.compile;
 #   amp      issue 6: the iteration with bf16 autocast, then also with the rollout policy as a CUDA graph;
@@ -18,12 +21,13 @@
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
 FAST="amp=true update_cudagraph=true identifier.recurrent_backend=triton cudagraph_policy=true"
-for item in "${@:-split update fast modules amp env memory tests}"; do
+for item in "${@:-split base update fast modules amp env memory tests}"; do
   for it in $item; do
     case "$it" in
       split) timeout 330 $tt --profile 2>&1 | quiet | tail -70 > "$O/train_4096.txt" ;;
-      update) timeout 450 python3 benchmarks/update_throughput.py 2>&1 | quiet | tail -40 > "$O/update_4096.txt" ;;
-      fast) timeout 450 $tt --num-envs 4096 8192 16384 --minibatch-envs 256 $FAST 2>&1 | quiet | tail -10 > "$O/train_fast.txt" ;;
+      base) timeout 150 $tt 2>&1 | quiet | tail -7 > "$O/train_4096_base.txt" ;;
+      update) eval "timeout 450 python3 benchmarks/update_throughput.py ${VARIANTS:+--variants $VARIANTS}" 2>&1 | quiet | tail -40 > "$O/update_4096.txt" ;;
+      fast) timeout 450 $tt --num-envs ${FAST_ENVS:-4096 8192 16384} --minibatch-envs 256 $FAST 2>&1 | quiet | tail -10 > "$O/train_fast.txt" ;;
       memory) timeout 400 $tt --num-envs 8192 16384 --minibatch-envs 256 2>&1 | quiet | tail -9 > "$O/train_8192_16384.txt" ;;
       modules) timeout 70 python3 benchmarks/modules_throughput.py --device cuda --num-envs 4096 --iters 5 --compile 2>&1 | quiet | tail -14 > "$O/modules_compile.txt" ;;
       amp)
@@ -31,7 +35,7 @@ for item in "${@:-split update fast modules amp env memory tests}"; do
         timeout 70 $tt amp=true cudagraph_policy=true 2>&1 | quiet | tail -7 > "$O/train_4096_amp_graph.txt" ;;
       env) timeout 150 python3 benchmarks/env_throughput.py --backend warp --device cuda --num-envs 4096 8192 16384 --pool-size 4096 --steps 40 --repeats 1 --no-rollout 2>&1 | quiet | tail -20 > "$O/env_pool.txt" ;;
       tests) timeout 150 python3 -P -m pytest -m gpu --warp-device cuda -q tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py 2>&1 | quiet | tail -6 > "$O/gpu_tests.txt" ;;
-      *) echo "unknown item: $it (split update fast modules amp env memory tests)" >&2; exit 2 ;;
+      *) echo "unknown item: $it (split base update fast modules amp env memory tests)" >&2; exit 2 ;;
     esac
   done
 done
