@@ -315,6 +315,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="embodiment pool sizes to compare (0: fresh sampling at every reset; N>0: resets draw "
         "from a device-resident pool of N pre-sampled embodiments)",
     )
+    p.add_argument(
+        "--graph-resets",
+        nargs="+",
+        type=int,
+        default=[0],
+        choices=(0, 1),
+        help="compare the pool reset eager (0) and replayed as a CUDA graph (1; env option "
+        "graph_resets; CUDA with a pool only)",
+    )
     args = p.parse_args(argv)
 
     if args.torch_threads > 0:
@@ -330,8 +339,15 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     rows: list[Row] = []
     rollout_rows: list[tuple[str, int, float, float]] = []
-    cases = [(r, n, p) for r in args.robots for n in args.num_envs for p in args.pool_size]
-    for robot, n, pool in cases:
+    cases = [
+        (r, n, p, g)
+        for r in args.robots
+        for n in args.num_envs
+        for p in args.pool_size
+        for g in args.graph_resets
+        if not (g and p == 0)
+    ]
+    for robot, n, pool, graph in cases:
         env = make_env(
             backend=args.backend,
             robots=(robot,),
@@ -340,19 +356,23 @@ def main(argv: Sequence[str] | None = None) -> None:
             seed=args.seed,
             episode_length_s=args.episode_length_s,
             pool_size=pool,
+            graph_resets=bool(graph),
         )
         if args.profile and not rows:
             print(f"\n### cProfile: {robot}, {n} envs, {args.steps} steps (by own time)\n")
             print("```\n" + profile_env(env, args.steps) + "```")
         env_sps, resets = bench_env(env, args.steps, warmup, args.repeats)
         raw_sps = bench_raw(env, args.steps, warmup, args.repeats)
-        rows.append(Row(robot if pool == 0 else f"{robot}+pool{pool}", n, env_sps, raw_sps, resets))
+        label = robot if pool == 0 else f"{robot}+pool{pool}" + ("+graph" if graph else "")
+        rows.append(Row(label, n, env_sps, raw_sps, resets))
         if args.backend == "mujoco" and not args.no_rollout:
             rollout_rows.append(
                 (robot, n, *bench_cpu_rollout(env, args.steps, args.nthread, args.repeats))
             )
         print(
-            f"  {robot} N={n} pool={pool}: env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s", flush=True
+            f"  {robot} N={n} pool={pool} graph={graph}: "
+            f"env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s",
+            flush=True,
         )
         del env
 

@@ -20,8 +20,10 @@ outside the env (:mod:`activeid.modules`). Keys and shapes: :mod:`activeid.keys`
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -62,6 +64,11 @@ class EnvOptions:
             0: sample every reset's embodiment afresh (exact, CPU-bound; the default).
         pool_refresh: Pool entries replaced by fresh samples per :meth:`LeggedEnv.refresh_pools`
             call (the trainer calls it once per iteration).
+        graph_resets: On CUDA with a pool, replay each robot's pool reset (gather the drawn
+            entries, write the env targets and model fields of the reset rows, build their
+            nominal state) as one CUDA graph (``tensordict.nn.CudaGraphModule``) instead of some
+            400 kernel launches; the entry indices and joint noise are drawn outside the graph,
+            from the same generator, so the results are those of the eager reset. Ignored on CPU.
     """
 
     num_envs: int = 4
@@ -71,6 +78,7 @@ class EnvOptions:
     max_joint_velocity: float = 1000.0
     pool_size: int = 0
     pool_refresh: int = 0
+    graph_resets: bool = False
 
 
 @dataclass
@@ -179,6 +187,8 @@ class LeggedEnv(EnvBase):
             start += count
         self.max_joints = max(b.model.num_joints for b in self.blocks)
         self._side_streams: list[torch.cuda.Stream] | None = None
+        #: Per robot block: the device part of its pool reset (a CUDA graph with graph_resets).
+        self._pool_writers: dict[int, Callable[..., tuple[torch.Tensor, torch.Tensor]]] = {}
         self.max_episode_steps = round(cfg.episode_length_s / CONTROL_DT)
         self.robot_names = tuple(b.model.name for b in self.blocks)
         self._init_buffers()
@@ -350,24 +360,29 @@ class LeggedEnv(EnvBase):
                 m = mask.view(-1, *([1] * (value.dim() - 1)))
                 view.copy_(torch.where(m, value, view))
 
-    def _place_at_nominal(
+    def _joint_noise(self, q_joint: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """Uniform [0, 1) draws for :meth:`_nominal_state`'s joint noise (shape of ``q_joint``);
+        an empty tensor when ``init_joint_noise`` is 0 (nothing is drawn)."""
+        if self.cfg.init_joint_noise <= 0:
+            return q_joint.new_empty(0)
+        return torch.rand(
+            q_joint.shape, generator=generator, dtype=q_joint.dtype, device=q_joint.device
+        )
+
+    def _nominal_state(
         self,
         block: _RobotBlock,
-        mask: torch.Tensor,
         ids: torch.Tensor,
         q_joint: torch.Tensor,
         jnt_range: torch.Tensor,
         spawn_height: torch.Tensor,
-        generator: torch.Generator,
-    ) -> None:
-        """Reset the ``mask`` rows of ``block``'s simulator to the nominal pose (joints ``q_joint``
-        plus optional noise, clipped to ``jnt_range``) with the trunk just above the floor; the
-        values are given for rows ``ids``."""
+        noise: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Full-batch ``qpos``, ``qvel`` of ``block``'s simulator with rows ``ids`` at the nominal
+        pose (joints ``q_joint`` plus ``noise`` scaled by ``init_joint_noise``, clipped to
+        ``jnt_range``) and the trunk just above the floor (the other rows are zeros)."""
         sim = block.backend
-        if self.cfg.init_joint_noise > 0:
-            noise = torch.rand(
-                q_joint.shape, generator=generator, dtype=q_joint.dtype, device=q_joint.device
-            )
+        if noise.numel():
             q_joint = torch.minimum(
                 torch.maximum(
                     q_joint + (2 * noise - 1) * self.cfg.init_joint_noise, jnt_range[..., 0]
@@ -380,7 +395,7 @@ class LeggedEnv(EnvBase):
         qpos[ids, 3] = 1.0
         qpos[ids[:, None], block.qpos_index] = q_joint.to(sim.device, sim.dtype)
         qvel = torch.zeros(sim.num_envs, sim.nv, dtype=sim.dtype, device=sim.device)
-        sim.reset(mask.to(sim.device), qpos, qvel)
+        return qpos, qvel
 
     def _resample(self, block: _RobotBlock, local: torch.Tensor) -> None:
         """Draw new embodiments for the block's ``local`` rows and place them at the nominal
@@ -396,9 +411,11 @@ class LeggedEnv(EnvBase):
         self._store_targets(block, e, local=local)
         mask = torch.zeros(sim.num_envs, dtype=torch.bool, device=sim.device)
         mask[local.to(sim.device)] = True
-        self._place_at_nominal(
-            block, mask, local, e["q_nominal"], e["jnt_range"], e["spawn_height"], self.rng
+        noise = self._joint_noise(e["q_nominal"], self.rng)
+        qpos, qvel = self._nominal_state(
+            block, local, e["q_nominal"], e["jnt_range"], e["spawn_height"], noise
         )
+        sim.reset(mask, qpos, qvel)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: object) -> TensorDictBase:
         if tensordict is not None and "_reset" in tensordict.keys():
@@ -411,22 +428,49 @@ class LeggedEnv(EnvBase):
 
     def _reset_from_pool(self, block: _RobotBlock, mask: torch.Tensor) -> None:
         """Give the masked rows of ``block`` (``mask``: ``(n_r,)`` bool) pool embodiments and put
-        them at their nominal pose: full-batch gathers and ``torch.where``, no host sync."""
+        them at their nominal pose: full-batch gathers and ``torch.where``, no host sync (one
+        CUDA-graph replay with ``graph_resets``)."""
         pool, n_r = block.pool, block.rows.stop - block.rows.start
-        e = pool.gather(
-            torch.randint(pool.size, (n_r,), generator=self.device_rng, device=self.device)
-        )
+        index = torch.randint(pool.size, (n_r,), generator=self.device_rng, device=self.device)
+        jr = block.model.num_joints
+        noise = self._joint_noise(pool.entries["q_nominal"].new_empty(n_r, jr), self.device_rng)
+        write = self._pool_writers.get(id(block))
+        if write is None:
+            write = functools.partial(self._write_pool_rows, block)
+            if self.cfg.graph_resets and self.device.type == "cuda":
+                from tensordict.nn import CudaGraphModule
+
+                write = CudaGraphModule(write, warmup=2)
+            self._pool_writers[id(block)] = write
+        try:
+            qpos, qvel = write(mask, index, noise)
+        except RuntimeError as err:  # the capture failed: eager from now on
+            warnings.warn(
+                f"CUDA-graph capture of the pool reset failed ({err}); resetting eagerly",
+                stacklevel=2,
+            )
+            write = self._pool_writers[id(block)] = functools.partial(self._write_pool_rows, block)
+            qpos, qvel = write(mask, index, noise)
+        block.backend.reset(mask.to(block.backend.device), qpos, qvel)
+
+    def _write_pool_rows(
+        self, block: _RobotBlock, mask: torch.Tensor, index: torch.Tensor, noise: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The device part of a pool reset: pool entries ``index`` (one per row of ``block``)
+        become the env targets and model fields of the ``mask`` rows; returns their nominal
+        ``qpos``, ``qvel`` (full batch)."""
+        n_r = block.rows.stop - block.rows.start
+        e = block.pool.gather(index)
         self._store_targets(block, e, mask=mask)
         fields = {k.removeprefix("field."): v for k, v in e.items() if k.startswith("field.")}
         block.backend.write_fields(fields, mask=mask.to(block.backend.device), recompute=False)
-        self._place_at_nominal(
+        return self._nominal_state(
             block,
-            mask,
             torch.arange(n_r, device=self.device),
             e["q_nominal"],
             e["jnt_range"],
             e["spawn_height"],
-            self.device_rng,
+            noise,
         )
 
     def _reset_rows(self, mask: torch.Tensor) -> None:

@@ -47,3 +47,40 @@ def test_env_cuda_matches_cpu_warp_first_steps() -> None:
             traj.append(td["obs", "joint_state"].cpu())
         out.append(torch.stack(traj))
     torch.testing.assert_close(out[0], out[1], atol=5e-3, rtol=0)
+
+
+def test_graph_resets_match_eager_resets() -> None:
+    """Pool resets replayed from CUDA graphs (graph_resets) give the eager resets' embodiments and
+    trajectories: the same entries and joint noise are drawn from the same generator."""
+    from tensordict.nn import CudaGraphModule
+
+    envs = [
+        make_env(
+            backend="warp",
+            device="cuda",
+            robots=("go2", "g1"),
+            num_envs=8,
+            pool_size=16,
+            episode_length_s=0.1,  # 5-step episodes: a pool reset every few steps
+            init_joint_noise=0.05,
+            graph_resets=graph,
+            seed=1,
+        )
+        for graph in (False, True)
+    ]
+    gen = torch.Generator().manual_seed(0)
+    actions = [torch.rand(8, envs[0].max_joints, generator=gen) * 2 - 1 for _ in range(16)]
+    targets, states = [], []
+    for env in envs:
+        td, target, state = env.reset(), [], []
+        for a in actions:
+            td["action"] = a.to(env.device)
+            _, td = env.step_and_maybe_reset(td)
+            target.append(td["target", "joint"].cpu())
+            state.append(td["obs", "joint_state"].cpu())
+        targets.append(torch.stack(target))
+        states.append(torch.stack(state))
+    writers = list(envs[1]._pool_writers.values())
+    assert len(writers) == 2 and all(isinstance(w, CudaGraphModule) for w in writers)
+    assert torch.equal(targets[1], targets[0])
+    torch.testing.assert_close(states[1], states[0], atol=1e-4, rtol=0)
