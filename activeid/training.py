@@ -327,10 +327,13 @@ class ActiveIdTrainer:
         Steps are written into one preallocated ``(N, T)`` buffer as they come (no second copy
         of the rollout at the end). Entries the env hands out as the same tensor at every step
         (the env's ``constant_keys``: joint mask, nominal descriptions, robot id) are stored
-        once, as expanded views.
+        once, as expanded views; entries whose ``"next"`` value equals the root one (the env's
+        ``episode_constant_keys``: targets, ground truth) are stored once per step, the ``"next"``
+        side being the same tensors as the root side.
         """
         buffer: TensorDictBase | None = None
         shared: dict = {}
+        mirrored = [("next", k) for k in getattr(self.base_env, "episode_constant_keys", ())]
         td = self.carry
         with set_exploration_type(ExplorationType.RANDOM):
             for t in range(steps):
@@ -342,16 +345,22 @@ class ActiveIdTrainer:
                 td, td_next = self.env.step_and_maybe_reset(td)
                 if buffer is None:
                     shared = _constant_entries(td, getattr(self.base_env, "constant_keys", ()))
-                    buffer = _empty_rollout(td.exclude(*shared), steps)
+                    buffer = _empty_rollout(td.exclude(*shared, *mirrored), steps)
                 for key, value in list(shared.items()):
                     if not _same_tensor(td.get(key), value):  # not shared after all: per step
                         buffer.set(key, _over_time(value, steps).clone())
                         del shared[key]
-                buffer[:, t] = td.exclude(*shared)
+                buffer[:, t] = td.exclude(*shared, *mirrored)
                 td = td_next
         self.carry = td
         for key, value in shared.items():
             buffer.set(key, _over_time(value, steps))
+        for _, key in mirrored:
+            root = buffer.get(key, None)
+            if root is not None:
+                for leaf, value in root.items(include_nested=True, leaves_only=True):
+                    leaf = leaf if isinstance(leaf, tuple) else (leaf,)
+                    buffer.set(("next", key, *leaf), value)
         return buffer
 
     # --------------------------------------------------------------------------------- update
@@ -461,6 +470,10 @@ class ActiveIdTrainer:
         unique = dict.fromkeys(k for k in wanted if not (isinstance(k, tuple) and k[0] == "next"))
         return list(unique)
 
+    def _prediction_keys(self) -> list:
+        k = self.identifier.keys
+        return [k.pred_joint, k.pred_general]
+
     @torch.no_grad()
     def robot_errors(self, batch: TensorDictBase) -> dict[str, float]:
         """Mean absolute identification error per robot and field (physical units), from the
@@ -469,8 +482,7 @@ class ActiveIdTrainer:
 
         nxt = batch.get("next")
         errors = physical_field_errors(
-            nxt.get(keys.PRED_JOINT),
-            nxt.get(keys.PRED_GENERAL),
+            *(nxt.get(k) for k in self._prediction_keys()),
             nxt.get(keys.TRUE_JOINT_PHYSICAL),
             nxt.get(keys.TRUE_GENERAL_PHYSICAL),
             nxt.get(keys.JOINT_MASK),
@@ -492,6 +504,9 @@ class ActiveIdTrainer:
         batch = self.collect(self.cfg.collector.rollout_steps)
         t_collect = time.perf_counter() - t0
         self.reward(batch)
+        errors = self.robot_errors(batch)
+        # The estimates r_id left in the rollout serve only those errors: free them for the update.
+        batch.get("next").exclude(*self._prediction_keys(), inplace=True)
         t1 = time.perf_counter()
         metrics = self.update(batch)
         t_update = time.perf_counter() - t1
@@ -512,7 +527,7 @@ class ActiveIdTrainer:
                 "frames": float(self.frames),
             }
         )
-        metrics.update(self.robot_errors(batch))
+        metrics.update(errors)
         if self.device.type == "cuda":  # to plot: memory must stay flat over a long run
             metrics["gpu_memory_gib"] = torch.cuda.memory_allocated(self.device) / 2**30
             metrics["gpu_peak_memory_gib"] = torch.cuda.max_memory_allocated(self.device) / 2**30

@@ -136,6 +136,10 @@ class LeggedEnv(EnvBase):
         keys.NOMINAL_GENERAL_DESCRIPTION,
         keys.ROBOT_ID,
     )
+    #: Entries whose ``"next"`` value equals the root value of the same step: they change only at
+    #: resets, which act after the step's ``"next"`` is built (the embodiment's targets and ground
+    #: truth). A rollout may store them once for both sides.
+    episode_constant_keys: tuple = (keys.TARGET, keys.GROUND_TRUTH)
 
     def __init__(
         self,

@@ -229,6 +229,10 @@ def test_collect_equals_stacked_steps_and_shares_constants():
     for key in (keys.JOINT_MASK, keys.NOMINAL_JOINT_DESCRIPTION, ("next", *keys.JOINT_MASK)):
         assert batch.get(key).stride(1) == 0, key
     assert batch.get(keys.JOINT_STATE).stride(1) != 0
+    # Targets and ground truth are stored once per step: "next" holds the root's tensors.
+    mirrored = (keys.TRUE_JOINT_DESCRIPTION, keys.TRUE_GENERAL_PHYSICAL, (keys.GROUND_TRUTH, "com"))
+    for key in mirrored:
+        assert batch.get(("next", *key)) is batch.get(key), key
 
 
 def test_collect_stores_per_step_an_entry_that_stops_being_shared():
