@@ -391,12 +391,10 @@ class MujocoWarpBackend:
         self._reset_mask.copy_(mask)
         self._run("reset", lambda: mjw.reset_data(self.model, self.data, reset=self._reset_mask_wp))
         rows = mask[:, None]
-        self._qpos.copy_(
-            torch.where(rows, qpos.to(device=self.device, dtype=self.dtype), self._qpos)
-        )
-        self._qvel.copy_(
-            torch.where(rows, qvel.to(device=self.device, dtype=self.dtype), self._qvel)
-        )
+        qpos = qpos.to(device=self.device, dtype=self.dtype)
+        qvel = qvel.to(device=self.device, dtype=self.dtype)
+        torch.where(rows, qpos, self._qpos, out=self._qpos)
+        torch.where(rows, qvel, self._qvel, out=self._qvel)
         self._actuator_force.masked_fill_(rows, 0.0)
 
     def step(self, ctrl: torch.Tensor, n_substeps: int) -> None:
@@ -528,7 +526,7 @@ class MujocoWarpBackend:
             value = value.to(device=self.device, dtype=self.dtype)
             if mask is not None:
                 m = mask.to(self.device).view(-1, *([1] * (dst.dim() - 1)))
-                dst.copy_(torch.where(m, value, dst))
+                torch.where(m, value, dst, out=dst)
             elif env_ids is None:
                 dst.copy_(value)
             else:

@@ -362,7 +362,7 @@ class LeggedEnv(EnvBase):
             else:
                 view = buf[rows, :jr] if joint_wise else buf[rows]
                 m = mask.view(-1, *([1] * (value.dim() - 1)))
-                view.copy_(torch.where(m, value, view))
+                torch.where(m, value, view, out=view)
 
     def _joint_noise(self, q_joint: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         """Uniform [0, 1) draws for :meth:`_nominal_state`'s joint noise (shape of ``q_joint``);
@@ -376,15 +376,16 @@ class LeggedEnv(EnvBase):
     def _nominal_state(
         self,
         block: _RobotBlock,
-        ids: torch.Tensor,
+        ids: torch.Tensor | None,
         q_joint: torch.Tensor,
         jnt_range: torch.Tensor,
         spawn_height: torch.Tensor,
         noise: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Full-batch ``qpos``, ``qvel`` of ``block``'s simulator with rows ``ids`` at the nominal
-        pose (joints ``q_joint`` plus ``noise`` scaled by ``init_joint_noise``, clipped to
-        ``jnt_range``) and the trunk just above the floor (the other rows are zeros)."""
+        """Full-batch ``qpos``, ``qvel`` of ``block``'s simulator with rows ``ids`` (None: every
+        row) at the nominal pose (joints ``q_joint`` plus ``noise`` scaled by
+        ``init_joint_noise``, clipped to ``jnt_range``) and the trunk just above the floor (the
+        other rows are zeros)."""
         sim = block.backend
         if noise.numel():
             q_joint = torch.minimum(
@@ -394,10 +395,17 @@ class LeggedEnv(EnvBase):
                 jnt_range[..., 1],
             )
         qpos = torch.zeros(sim.num_envs, sim.nq, dtype=sim.dtype, device=sim.device)
-        ids = ids.to(sim.device)
-        qpos[ids, 2] = (spawn_height + 0.005).to(sim.device, sim.dtype)
-        qpos[ids, 3] = 1.0
-        qpos[ids[:, None], block.qpos_index] = q_joint.to(sim.device, sim.dtype)
+        height = (spawn_height + 0.005).to(sim.device, sim.dtype)
+        q_joint = q_joint.to(sim.device, sim.dtype)
+        if ids is None:  # slices and one index_copy_: fewer kernels than index assignments
+            qpos[:, 2] = height
+            qpos[:, 3] = 1.0
+            qpos.index_copy_(1, block.qpos_index, q_joint)
+        else:
+            ids = ids.to(sim.device)
+            qpos[ids, 2] = height
+            qpos[ids, 3] = 1.0
+            qpos[ids[:, None], block.qpos_index] = q_joint
         qvel = torch.zeros(sim.num_envs, sim.nv, dtype=sim.dtype, device=sim.device)
         return qpos, qvel
 
@@ -463,18 +471,12 @@ class LeggedEnv(EnvBase):
         """The device part of a pool reset: pool entries ``index`` (one per row of ``block``)
         become the env targets and model fields of the ``mask`` rows; returns their nominal
         ``qpos``, ``qvel`` (full batch)."""
-        n_r = block.rows.stop - block.rows.start
         e = block.pool.gather(index)
         self._store_targets(block, e, mask=mask)
         fields = {k.removeprefix("field."): v for k, v in e.items() if k.startswith("field.")}
         block.backend.write_fields(fields, mask=mask.to(block.backend.device), recompute=False)
         return self._nominal_state(
-            block,
-            torch.arange(n_r, device=self.device),
-            e["q_nominal"],
-            e["jnt_range"],
-            e["spawn_height"],
-            noise,
+            block, None, e["q_nominal"], e["jnt_range"], e["spawn_height"], noise
         )
 
     def _reset_rows(self, mask: torch.Tensor) -> None:
