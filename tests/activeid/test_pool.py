@@ -121,3 +121,24 @@ def test_pool_on_warp_cpu_device_gives_finite_rollout() -> None:
     masses = env.blocks[0].backend.read_field("body_mass")[:, 1]
     pool_masses = env.blocks[0].pool.entries["field.body_mass"][:, 1]
     assert all(bool((pool_masses == m).any()) for m in masses)
+
+
+def test_failed_reset_capture_falls_back_to_the_eager_reset() -> None:
+    """If a robot's graphed pool reset cannot be captured, the reset warns and runs eagerly: the
+    env ends up exactly as one that never tried."""
+    envs = [make_env(robots=("go2",), num_envs=4, seed=5, pool_size=8) for _ in range(2)]
+    tried, plain = envs
+    block = tried.blocks[0]
+
+    def failing_capture(*args):
+        raise RuntimeError("operation not permitted when stream is capturing")
+
+    tried._pool_writers[id(block)] = failing_capture
+    mask = torch.tensor([True, False, True, False])
+    with pytest.warns(UserWarning, match="resetting eagerly"):
+        tried._reset_rows(mask)
+    plain._reset_rows(mask)
+    assert tried._pool_writers[id(block)] is not failing_capture
+    for name in ("true_joint_phys", "q_nominal", "spawn_height"):
+        assert torch.equal(getattr(tried, name), getattr(plain, name))
+    assert np.array_equal(block.backend.qpos.numpy(), plain.blocks[0].backend.qpos.numpy())

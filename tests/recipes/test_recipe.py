@@ -153,6 +153,52 @@ def test_update_settings_are_validated(items: list[str], message: str) -> None:
     load_cfg(CONFIG, ["update_cudagraph=true", "identifier.recurrent_backend=scan"])
 
 
+def test_learning_rate_keeps_the_resuming_runs_form() -> None:
+    """A captured update (update_cudagraph) reads the learning rate from a tensor that must stay
+    the same object; an eager run keeps a float. Loading either kind of checkpoint keeps the
+    resuming run's form and takes the checkpoint's value, and annealing writes into the tensor."""
+    cfg = load_cfg(CONFIG, [*TINY, "logger.backend=''"])
+    graph_like, eager = ActiveIdTrainer(cfg), ActiveIdTrainer(cfg)
+    lr_tensor = torch.tensor(1e-3)
+    for group in graph_like.optimizer.param_groups:  # what the CUDA constructor sets up
+        group["lr"] = lr_tensor
+    eager._set_lr(2e-4)
+    graph_like.load_state_dict(eager.state_dict())
+    assert all(g["lr"] is lr_tensor for g in graph_like.optimizer.param_groups)
+    assert float(lr_tensor) == pytest.approx(2e-4)
+    graph_like._set_lr(5e-5)
+    assert graph_like.optimizer.param_groups[0]["lr"] is lr_tensor
+    assert float(lr_tensor) == pytest.approx(5e-5)
+    eager.load_state_dict(graph_like.state_dict())
+    lr = eager.optimizer.param_groups[0]["lr"]
+    assert isinstance(lr, float) and lr == pytest.approx(5e-5)
+
+
+def test_failed_update_capture_falls_back_to_the_eager_step() -> None:
+    """If the CUDA-graph update step cannot be captured, the step warns once and runs eagerly:
+    same losses and parameters as a run that never tried."""
+    cfg = load_cfg(CONFIG, [*TINY, "logger.backend=''"])
+    tried, plain = ActiveIdTrainer(cfg), ActiveIdTrainer(cfg)
+
+    def failing_capture(sub):
+        raise RuntimeError("operation not permitted when stream is capturing")
+
+    tried._graph_step = failing_capture
+    batch = plain.collect(cfg.collector.rollout_steps)
+    plain.reward(batch)
+    plain.advantages(batch)
+    batch = batch.select(*plain.update_keys(), strict=False)
+    with pytest.warns(UserWarning, match="running it eagerly"):
+        first = tried.minibatch_step(batch.clone())
+    assert tried._graph_step is None
+    second = tried.minibatch_step(batch.clone())
+    for out in (first, second):
+        ref = plain.minibatch_step(batch.clone())
+        assert torch.equal(out["loss_identification"], ref["loss_identification"])
+    for a, b in zip(tried.params, plain.params, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_portable_checkpoint_resumes_networks_with_fresh_envs(tmp_path: Path) -> None:
     """A portable checkpoint (no env state) restores networks, optimizer and counters and then
     continues with fresh envs; it is much smaller than the full checkpoint."""
