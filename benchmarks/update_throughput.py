@@ -18,6 +18,8 @@ minibatches, after warm-up steps (compilation, autotuning, allocator):
 
     python benchmarks/update_throughput.py                                    # GPU, warp, 4096 envs
     python benchmarks/update_throughput.py --variants "" "amp=true" --profile
+    python benchmarks/update_throughput.py --backend mujoco --device cpu --num-envs 16 \\
+        --rollout-steps 128 --steps 1 --warmup 0 --variants "" --count <paper network sizes...>
     python benchmarks/update_throughput.py --backend mujoco --device cpu --num-envs 8 \\
         --rollout-steps 16 --steps 2 --warmup 1 --variants "" "identifier.recurrent_backend=scan"
 
@@ -99,6 +101,40 @@ def time_variant(
     }
 
 
+def count_costs(trainer: ActiveIdTrainer, sub) -> dict[str, float]:
+    """Matrix-product FLOP (``torch.profiler`` ``with_flops``) of the identification loss and of
+    the PPO loss, forward + backward, and the bytes autograd saves for backward, on minibatch
+    ``sub``."""
+    from torch.autograd.graph import saved_tensors_hooks
+    from torch.profiler import ProfilerActivity, profile
+
+    def flops(fn) -> float:
+        with profile(activities=[ProfilerActivity.CPU], with_flops=True) as prof:
+            fn()
+        return float(sum(e.flops for e in prof.key_averages() if e.flops))
+
+    def identification() -> None:
+        trainer.id_loss(sub.clone())["loss_identification"].backward()
+
+    def ppo() -> None:
+        out = trainer.ppo_loss(sub.clone().reshape(-1))
+        sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+
+    saved = [0]
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        saved[0] += t.numel() * t.element_size()
+        return t
+
+    costs = {"identifier_flop": flops(identification), "ppo_flop": flops(ppo)}
+    with saved_tensors_hooks(pack, lambda t: t):
+        trainer.id_loss(sub.clone())
+        trainer.ppo_loss(sub.clone().reshape(-1))
+    trainer.optimizer.zero_grad(set_to_none=True)
+    costs["saved_bytes"] = float(saved[0])
+    return costs
+
+
 def _profile(trainer: ActiveIdTrainer, minibatches: list, rows: int = 30) -> None:
     """Print the ops with the most device (CUDA) or CPU time over ``minibatches`` steps, and how
     busy the device was."""
@@ -139,6 +175,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--warmup", type=int, default=4, help="untimed minibatch steps first")
     p.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS))
     p.add_argument("--profile", action="store_true", help="torch.profiler table per variant")
+    p.add_argument(
+        "--count",
+        action="store_true",
+        help="first print the matrix-product FLOP and saved-for-backward bytes of one minibatch",
+    )
     p.add_argument("overrides", nargs="*", help="recipe key=value items for every variant")
     args = p.parse_args(argv)
     device = args.device or ("cuda" if args.backend == "warp" else "cpu")
@@ -162,11 +203,21 @@ def main(argv: Sequence[str] | None = None) -> None:
     batch = batch.select(*collector.update_keys(), strict=False)
     groups = min(cfg.loss.num_minibatches, batch.shape[0])
     minibatches = _minibatches(batch, groups, args.warmup + args.steps, cfg.seed)
-    del collector
     print(
         f"minibatch: {minibatches[0].shape[0]} env sequences x {batch.shape[1]} steps; "
         f"{cfg.loss.ppo_epochs} epochs x {groups} minibatches per update"
     )
+    if args.count:
+        c = count_costs(collector, minibatches[0])
+        n = minibatches[0].numel()
+        print(
+            f"per sample, forward + backward: identifier {c['identifier_flop'] / n / 1e6:.2f} "
+            f"MFLOP, policy + critic {c['ppo_flop'] / n / 1e6:.2f} MFLOP (matrix products); "
+            f"saved for backward {c['saved_bytes'] / n / 1e3:.1f} KB. Per minibatch of {n} "
+            f"samples: {(c['identifier_flop'] + c['ppo_flop']) / 1e9:.1f} GFLOP, "
+            f"{c['saved_bytes'] / 1e9:.2f} GB saved"
+        )
+    del collector
     rows = []
     for variant in args.variants:
         items = variant.split()
