@@ -69,7 +69,7 @@ def _minibatches(batch, groups: int, count: int, seed: int) -> list:
 
 
 def time_variant(
-    cfg_args: list[str], env, batch, minibatches: list, warmup: int, profile: bool
+    cfg_args: list[str], env, minibatches: list, warmup: int, profile: bool
 ) -> dict[str, float]:
     """Build a trainer for ``cfg_args`` on ``env`` and time its minibatch steps."""
     trainer = ActiveIdTrainer(load_cfg(CONFIG, cfg_args), env=env)
@@ -153,8 +153,8 @@ def _profile(trainer: ActiveIdTrainer, minibatches: list, rows: int = 30) -> Non
     sort = "self_device_time_total" if cuda else "self_cpu_time_total"
     print(f"\nprofile of {len(minibatches)} minibatch steps, sorted by {sort}:")
     print(averages.table(sort_by=sort, row_limit=rows, max_name_column_width=60))
-    launches = sum(e.count for e in averages if e.key in ("cudaLaunchKernel", "cuLaunchKernel"))
     if cuda:
+        launches = sum(e.count for e in averages if e.key in ("cudaLaunchKernel", "cuLaunchKernel"))
         busy = sum(e.self_device_time_total for e in averages) / 1e6
         print(
             f"device busy {busy:.3f} s of {wall:.3f} s profiled wall ({busy / wall:.0%}); "
@@ -222,7 +222,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     for variant in args.variants:
         items = variant.split()
         try:
-            r = time_variant(base + items, env, batch, minibatches, args.warmup, args.profile)
+            r = time_variant(base + items, env, minibatches, args.warmup, args.profile)
         except Exception as err:  # a variant this machine cannot run (e.g. no triton)
             print(f"  variant {variant or 'eager'!r} failed: {type(err).__name__}: {err}")
             continue

@@ -456,7 +456,9 @@ class LeggedEnv(EnvBase):
             self._pool_writers[id(block)] = write
         try:
             qpos, qvel = write(mask, index, noise)
-        except RuntimeError as err:  # the capture failed: eager from now on
+        except RuntimeError as err:
+            if isinstance(write, functools.partial):
+                raise  # the eager reset itself failed: nothing to fall back to
             warnings.warn(
                 f"CUDA-graph capture of the pool reset failed ({err}); resetting eagerly",
                 stacklevel=2,
