@@ -6,8 +6,15 @@ For each robot and ``N``:
   ``step_and_maybe_reset`` loop: random actions, torque-speed limits, observations, terminations,
   resets with re-randomization (sampling, ground truth, descriptions, ``set_const``) included;
 * **raw**: ``backend.step(ctrl, SUBSTEPS)`` only, on the same backend (the same randomized
-  models, started from a fresh reset), holding the same ctrl (the nominal targets);
-* **env/raw**: the fraction of raw simulator speed the env keeps.
+  models, started from a fresh reset), with random PD targets of the env loop's distribution;
+* **env/raw**: the fraction of raw simulator speed the env keeps. Env and raw runs alternate
+  (``--repeats`` pairs) and the ratio is the median of the pairs' ratios, so that a shared
+  machine's load, which drifts over seconds, slows both sides of a pair alike; the steps/s
+  columns are the best runs;
+* **physics share**: the fraction of the env loop's time spent in the simulators' ``step`` calls
+  (a separate, instrumented run: :func:`physics_share`). It differs from env/raw where the env's
+  own states cost the simulator more or less than raw's fresh-reset ones (random actions topple
+  robots: more contacts), so it is the one that isolates the env's overhead.
 
 On the CPU (``--backend mujoco``) a second table compares ways of raw-stepping the same per-env
 models: the backend's Python loop of ``mj_step`` per env, and ``mujoco.rollout`` (its C++
@@ -18,7 +25,7 @@ control step. Warp on CUDA is timed with ``torch.cuda.synchronize`` around each 
 Every results table ends with one line per row::
 
     summary: card=<name> backend=<b> robot=<r> envs=<N> env_steps_per_s=<x> ...
-        ... raw_steps_per_s=<y> env_over_raw=<ratio>
+        ... raw_steps_per_s=<y> env_over_raw=<ratio> physics_share=<share>
 
 (one line in the output, wrapped here; the card name without spaces), and the CPU rollout table
 with ``rollout_summary: card=... robot=... envs=... nthread=... loop_steps_per_s=...
@@ -54,18 +61,16 @@ from activeid.robots.builder import SUBSTEPS
 
 @dataclass
 class Row:
-    """One measurement: env and raw control steps per second (summed over envs)."""
+    """One measurement: env and raw control steps per second (summed over envs; best runs) and
+    the env/raw ratio (median over alternating env/raw pairs of runs)."""
 
     robot: str
     num_envs: int
     env_steps_per_s: float
     raw_steps_per_s: float
     resets_per_step: float
-
-    @property
-    def ratio(self) -> float:
-        """Env speed as a fraction of raw simulator speed."""
-        return self.env_steps_per_s / self.raw_steps_per_s
+    ratio: float
+    physics_share: float
 
 
 def device_name(device: torch.device) -> str:
@@ -131,6 +136,45 @@ def bench_env(env: LeggedEnv, steps: int, warmup: int, repeats: int) -> tuple[fl
 
     seconds = _timed(one, steps, warmup, env.device, repeats)
     return env.num_envs * steps / seconds, int(ends) / (env.num_envs * calls[0])
+
+
+def physics_share(env: LeggedEnv, steps: int, warmup: int) -> float:
+    """Fraction of the env loop's time spent in the simulators' ``step`` calls.
+
+    Unlike ``raw``, this physics is exactly the work the env loop asked for (the states its
+    random actions and resets led to, e.g. robots lying on the floor with many contacts). Each
+    backend's ``step`` is timed with CUDA synchronized around it, which serializes the robots'
+    streams and the host's launches, so this is a separate run from the env measurement.
+    """
+    physics = [0.0]
+    wrapped = []
+    for b in env.blocks:
+        step = b.backend.step
+
+        def timed(ctrl: torch.Tensor, n_substeps: int, step: Callable = step) -> None:
+            _sync(env.device)
+            start = time.perf_counter()
+            step(ctrl, n_substeps)
+            _sync(env.device)
+            physics[0] += time.perf_counter() - start
+
+        wrapped.append(b.backend)
+        b.backend.step = timed
+    try:
+        state = {"td": env.reset()}
+
+        def one() -> None:
+            td = env.rand_action(state["td"])
+            _, state["td"] = env.step_and_maybe_reset(td)
+
+        for _ in range(warmup):
+            one()
+        physics[0] = 0.0
+        seconds = _timed(one, steps, 0, env.device)
+    finally:
+        for backend in wrapped:
+            del backend.step  # the instance attribute; the class's method shows through again
+    return physics[0] / seconds
 
 
 def _random_targets(env: LeggedEnv, num: int) -> torch.Tensor:
@@ -266,12 +310,15 @@ def _fmt(x: float) -> str:
 def print_table(rows: Sequence[Row], card: str, backend: str) -> None:
     """The env-vs-raw markdown table, ending with one ``summary:`` line per row."""
     print(f"\n### Env vs raw simulator throughput ({backend}, {card})\n")
-    print("| robot | envs | env steps/s | raw steps/s | env/raw | episode ends per env step |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    print(
+        "| robot | envs | env steps/s | raw steps/s | env/raw | physics share of the env loop "
+        "| episode ends per env step |"
+    )
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
         print(
             f"| {r.robot} | {r.num_envs} | {_fmt(r.env_steps_per_s)} | {_fmt(r.raw_steps_per_s)} "
-            f"| {r.ratio:.2f} | {r.resets_per_step:.3f} |"
+            f"| {r.ratio:.2f} | {r.physics_share:.2f} | {r.resets_per_step:.3f} |"
         )
     print()
     card_id = card.replace(" ", "")
@@ -279,7 +326,7 @@ def print_table(rows: Sequence[Row], card: str, backend: str) -> None:
         print(
             f"summary: card={card_id} backend={backend} robot={r.robot} envs={r.num_envs} "
             f"env_steps_per_s={r.env_steps_per_s:.1f} raw_steps_per_s={r.raw_steps_per_s:.1f} "
-            f"env_over_raw={r.ratio:.3f}"
+            f"env_over_raw={r.ratio:.3f} physics_share={r.physics_share:.3f}"
         )
 
 
@@ -298,7 +345,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--nthread", type=int, default=2, help="mujoco.rollout threads (CPU table)")
     p.add_argument("--no-rollout", action="store_true", help="skip the CPU mj_step/rollout table")
     p.add_argument("--profile", action="store_true", help="cProfile the env loop of the first case")
-    p.add_argument("--repeats", type=int, default=3, help="runs per measurement; the best counts")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="alternating env/raw pairs of runs per measurement (best steps/s, median ratio)",
+    )
     p.add_argument(
         "--torch-threads",
         type=int,
@@ -361,10 +413,17 @@ def main(argv: Sequence[str] | None = None) -> None:
         if args.profile and not rows:
             print(f"\n### cProfile: {robot}, {n} envs, {args.steps} steps (by own time)\n")
             print("```\n" + profile_env(env, args.steps) + "```")
-        env_sps, resets = bench_env(env, args.steps, warmup, args.repeats)
-        raw_sps = bench_raw(env, args.steps, warmup, args.repeats)
+        pairs = [
+            (bench_env(env, args.steps, warmup, 1), bench_raw(env, args.steps, warmup, 1))
+            for _ in range(args.repeats)
+        ]
+        env_sps = max(e for (e, _), _ in pairs)
+        raw_sps = max(r for _, r in pairs)
+        resets = float(np.mean([ends for (_, ends), _ in pairs]))
+        ratio = float(np.median([e / r for (e, _), r in pairs]))
+        share = physics_share(env, args.steps, warmup)
         label = robot if pool == 0 else f"{robot}+pool{pool}" + ("+graph" if graph else "")
-        rows.append(Row(label, n, env_sps, raw_sps, resets))
+        rows.append(Row(label, n, env_sps, raw_sps, resets, ratio, share))
         if args.backend == "mujoco" and not args.no_rollout:
             rollout_rows.append(
                 (robot, n, *bench_cpu_rollout(env, args.steps, args.nthread, args.repeats))
