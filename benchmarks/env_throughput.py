@@ -43,7 +43,6 @@ from __future__ import annotations
 import argparse
 import cProfile
 import io
-import platform
 import pstats
 import time
 from collections.abc import Callable, Sequence
@@ -52,6 +51,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 import torch
+from timing import card_name, sync
 
 from activeid.envs import LeggedEnv
 from activeid.factory import make_env
@@ -71,25 +71,6 @@ class Row:
     resets_per_step: float
     ratio: float
     physics_share: float
-
-
-def device_name(device: torch.device) -> str:
-    """The GPU's name (``torch.cuda.get_device_name``) or the CPU's model name."""
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def _timed(
@@ -112,11 +93,11 @@ def _timed(
             setup()
         for _ in range(warmup):
             fn()
-        _sync(device)
+        sync(device)
         start = time.perf_counter()
         for _ in range(steps):
             fn()
-        _sync(device)
+        sync(device)
         best = min(best, time.perf_counter() - start)
     return best
 
@@ -152,10 +133,10 @@ def physics_share(env: LeggedEnv, steps: int, warmup: int) -> float:
         step = b.backend.step
 
         def timed(ctrl: torch.Tensor, n_substeps: int, step: Callable = step) -> None:
-            _sync(env.device)
+            sync(env.device)
             start = time.perf_counter()
             step(ctrl, n_substeps)
-            _sync(env.device)
+            sync(env.device)
             physics[0] += time.perf_counter() - start
 
         wrapped.append(b.backend)
@@ -382,7 +363,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         torch.set_num_threads(args.torch_threads)
     device = torch.device(args.device or ("cuda" if args.backend == "warp" else "cpu"))
     warmup = args.warmup if args.warmup is not None else (50 if device.type == "cuda" else 5)
-    card = device_name(device)
+    card = card_name(device)
     print(
         f"device: {card} | backend: {args.backend} | torch {torch.__version__} | "
         f"mujoco {mujoco.__version__} | torch threads {torch.get_num_threads()} | "

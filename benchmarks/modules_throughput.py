@@ -16,34 +16,29 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict
+from timing import card_name, sync
 
 from activeid import keys as K
 from activeid.descriptions import GENERAL_DESCRIPTION_DIM, JOINT_DESCRIPTION_DIM
 from activeid.modules import URMA, IdentificationLoss, MaskedTanhNormal, URMACritic, make_identifier
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def _time(step: Callable[[], None], device: torch.device, warmup: int, iters: int) -> float:
     """Median wall time of ``step`` in milliseconds."""
     for _ in range(warmup):
         step()
-    _sync(device)
+    sync(device)
     times = []
     for _ in range(iters):
         start = time.perf_counter()
         step()
-        _sync(device)
+        sync(device)
         times.append(time.perf_counter() - start)
     return 1e3 * statistics.median(times)
 
@@ -137,12 +132,6 @@ def bench_identifier(
     return _time(step, device, args.warmup, args.iters)
 
 
-def _device_name(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    return f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
-
-
 def main() -> None:
     """Run the benchmark and print a markdown table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -160,7 +149,10 @@ def main() -> None:
     benches = {"policy": bench_policy, "critic": bench_critic, "identifier": bench_identifier}
     n = args.num_envs
 
-    print(f"Device: {_device_name(device)}; torch {torch.__version__}; N = {n}, T = {args.seq_len}")
+    print(
+        f"Device: {card_name(device)} ({torch.get_num_threads()} torch threads); "
+        f"torch {torch.__version__}; N = {n}, T = {args.seq_len}"
+    )
     print()
     header = "| module | J | samples | eager ms | eager samples/s |"
     sep = "|---|---|---|---|---|"

@@ -23,21 +23,14 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import torch
+from timing import RECIPE_CONFIG, card_name, sync
 
 from activeid.actuation import joint_targets
 from activeid.config import load_cfg
 from activeid.training import ActiveIdTrainer
-
-CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "ppo_active_id.yaml"
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 class _Timer:
@@ -49,14 +42,19 @@ class _Timer:
 
     def wrap(self, fn: Callable[..., Any]) -> Callable[..., Any]:
         def timed(*args: Any, **kwargs: Any) -> Any:
-            _sync(self.device)
+            sync(self.device)
             t = time.perf_counter()
             out = fn(*args, **kwargs)
-            _sync(self.device)
+            sync(self.device)
             self.total += time.perf_counter() - t
             return out
 
         return timed
+
+
+def _phase(label: str, since: float) -> None:
+    """Print how long a phase took (flushed: a run cut short still shows where it was)."""
+    print(f"  {label} in {time.perf_counter() - since:.1f} s", flush=True)
 
 
 def physics_only(trainer: ActiveIdTrainer, steps: int) -> float:
@@ -66,28 +64,33 @@ def physics_only(trainer: ActiveIdTrainer, steps: int) -> float:
     action = 2 * torch.rand(env.num_envs, env.max_joints, device=dev) - 1
     target = joint_targets(action, env.q_nominal, env.action_scale)
     env.step_physics(target)  # warm-up (graph capture)
-    _sync(dev)
+    sync(dev)
     t = time.perf_counter()
     for _ in range(steps):
         env.step_physics(target)
-    _sync(dev)
+    sync(dev)
     return env.num_envs * steps / (time.perf_counter() - t)
 
 
 def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[str, float]:
     """Benchmark one configuration; returns the figures of one table row."""
-    cfg = load_cfg(CONFIG, cfg_args)
+    start = time.perf_counter()
+    cfg = load_cfg(RECIPE_CONFIG, cfg_args)
     trainer = ActiveIdTrainer(cfg)
     dev = trainer.device
+    _phase(f"envs={cfg.env.num_envs}: env and trainer built", start)
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
+    t = time.perf_counter()
     trainer.iteration_step()  # warm-up: kernel compilation, graph capture, allocator
-    _sync(dev)
+    sync(dev)
+    _phase(f"envs={cfg.env.num_envs}: warm-up iteration", t)
     t = time.perf_counter()
     for _ in range(iterations):
         trainer.iteration_step()
-    _sync(dev)
+    sync(dev)
     wall = time.perf_counter() - t
+    _phase(f"envs={cfg.env.num_envs}: {iterations} timed iteration(s)", t)
     frames = trainer.frames_per_iteration * iterations
 
     # Instrumented iteration: wrap the pieces with synchronized timers.
@@ -129,14 +132,14 @@ def profile_iteration(cfg_args: list[str], rows: int = 25) -> None:
     warm-up iteration."""
     from torch.profiler import ProfilerActivity, profile
 
-    trainer = ActiveIdTrainer(load_cfg(CONFIG, cfg_args))
+    trainer = ActiveIdTrainer(load_cfg(RECIPE_CONFIG, cfg_args))
     trainer.iteration_step()
     cuda = trainer.device.type == "cuda"
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
-    _sync(trainer.device)
+    sync(trainer.device)
     with profile(activities=activities) as prof:
         trainer.iteration_step()
-        _sync(trainer.device)
+        sync(trainer.device)
     sort = "self_cuda_time_total" if cuda else "self_cpu_time_total"
     print(f"\nprofile of one iteration ({' '.join(cfg_args)}), sorted by {sort}:")
     print(prof.key_averages().table(sort_by=sort, row_limit=rows, max_name_column_width=60))
@@ -169,7 +172,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     args = p.parse_args(argv)
     device = args.device or ("cuda" if args.backend == "warp" else "cpu")
-    card = torch.cuda.get_device_name(0) if device.startswith("cuda") else "cpu"
+    card = card_name(device)
     print(f"card: {card} | backend: {args.backend} | torch {torch.__version__}")
     rows = []
     first_cfg_args: list[str] = []

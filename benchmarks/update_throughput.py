@@ -32,14 +32,13 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Sequence
-from pathlib import Path
 
 import torch
+from timing import RECIPE_CONFIG, card_name, sync
 
 from activeid.config import load_cfg
 from activeid.training import ActiveIdTrainer, make_env_from_cfg
 
-CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "ppo_active_id.yaml"
 DEFAULT_VARIANTS = (
     "",
     "identifier.recurrent_backend=triton",
@@ -50,11 +49,6 @@ DEFAULT_VARIANTS = (
     "compile=true",
     "amp=true compile=true update_cudagraph=true identifier.recurrent_backend=triton",
 )
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def _minibatches(batch, groups: int, count: int, seed: int) -> list:
@@ -71,12 +65,18 @@ def _minibatches(batch, groups: int, count: int, seed: int) -> list:
 def time_variant(
     cfg_args: list[str], env, minibatches: list, warmup: int, profile: bool
 ) -> dict[str, float]:
-    """Build a trainer for ``cfg_args`` on ``env`` and time its minibatch steps."""
-    trainer = ActiveIdTrainer(load_cfg(CONFIG, cfg_args), env=env)
+    """Build a trainer for ``cfg_args`` on ``env`` and time its minibatch steps. The seconds of
+    each warm-up step are printed as it ends (compilation, autotuning and graph capture happen
+    there), so that a run cut short shows which step took the time."""
+    trainer = ActiveIdTrainer(load_cfg(RECIPE_CONFIG, cfg_args), env=env)
     dev = trainer.device
+    warm_s = []
     for sub in minibatches[:warmup]:
+        t0 = time.perf_counter()
         trainer.minibatch_step(sub.clone())
-    _sync(dev)
+        sync(dev)
+        warm_s.append(time.perf_counter() - t0)
+        print(f"    warm-up step {len(warm_s)}: {warm_s[-1]:.2f} s", flush=True)
     timed = [sub.clone() for sub in minibatches[warmup:]]
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
@@ -85,7 +85,7 @@ def time_variant(
     for sub in timed:
         losses.append(trainer.minibatch_step(sub)["loss_identification"])
     host = time.perf_counter() - t0
-    _sync(dev)
+    sync(dev)
     wall = time.perf_counter() - t0
     if profile:
         _profile(trainer, timed[: min(4, len(timed))])
@@ -142,12 +142,12 @@ def _profile(trainer: ActiveIdTrainer, minibatches: list, rows: int = 30) -> Non
 
     cuda = trainer.device.type == "cuda"
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
-    _sync(trainer.device)
+    sync(trainer.device)
     t0 = time.perf_counter()
     with profile(activities=activities) as prof:
         for sub in minibatches:
             trainer.minibatch_step(sub)
-        _sync(trainer.device)
+        sync(trainer.device)
     wall = time.perf_counter() - t0
     averages = prof.key_averages()
     sort = "self_device_time_total" if cuda else "self_cpu_time_total"
@@ -183,7 +183,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("overrides", nargs="*", help="recipe key=value items for every variant")
     args = p.parse_args(argv)
     device = args.device or ("cuda" if args.backend == "warp" else "cpu")
-    card = torch.cuda.get_device_name(0) if device.startswith("cuda") else "cpu"
+    card = card_name(device)
     print(f"card: {card} | backend: {args.backend} | torch {torch.__version__}")
     base = [
         f"backend={args.backend}",
@@ -194,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         *([f"collector.rollout_steps={args.rollout_steps}"] if args.rollout_steps else []),
         *args.overrides,
     ]
-    cfg = load_cfg(CONFIG, base)
+    cfg = load_cfg(RECIPE_CONFIG, base)
     env = make_env_from_cfg(cfg)
     collector = ActiveIdTrainer(cfg, env=env)
     batch = collector.collect(cfg.collector.rollout_steps)
@@ -221,6 +221,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows = []
     for variant in args.variants:
         items = variant.split()
+        print(f"  {variant or 'eager'}: building and warming up", flush=True)
         try:
             r = time_variant(base + items, env, minibatches, args.warmup, args.profile)
         except Exception as err:  # a variant this machine cannot run (e.g. no triton)

@@ -1,9 +1,23 @@
 # Sourced by the device-call scripts (scripts/device_*.sh, after the wheel calls): the installed
-# stack and this checkout on the path, $O (= $OUT) for the results, and `quiet` to drop warp's
-# kernel-loading lines from a log.
+# stack and this checkout on the path, $O (= $OUT) for the results, `quiet` to drop warp's
+# kernel-loading and tensordict's graph-registration lines from a log, and `item` to run one
+# measurement with a time limit, a stack dump when the limit cuts it, and a line in timeline.txt.
 set -u
 . /tmp/site/env.sh
 bash scripts/device_install.sh >/dev/null 2>&1
 O=${OUT:-/tmp/out}; mkdir -p "$O"
 export PYTHONWARNINGS=ignore
-quiet() { grep -v "^Module \|^Warp \|^   " ; }
+# Python dumps every thread's stack on SIGABRT: `item` stops a command that runs past its limit
+# with SIGABRT, so a cut-short log ends with where it was (compiling, autotuning, waiting...).
+export PYTHONFAULTHANDLER=1
+quiet() { grep -v "^Module \|^Warp \|^   \|\[tensordict\]\[INFO\]" ; }
+# item NAME LIMIT_S LINES CMD...: run CMD (its output, quiet, last LINES lines, into $O/NAME.txt)
+# for at most LIMIT_S seconds; append "NAME rc=.. seconds=.." to $O/timeline.txt.
+item() {
+  local name=$1 limit=$2 lines=$3 start rc
+  shift 3
+  start=$(date +%s)
+  timeout -s ABRT "$limit" "$@" 2>&1 | quiet | tail -n "$lines" > "$O/$name.txt"
+  rc=${PIPESTATUS[0]}
+  echo "$name rc=$rc seconds=$(( $(date +%s) - start )) limit=$limit" >> "$O/timeline.txt"
+}
