@@ -162,6 +162,25 @@ def _over_time(value: torch.Tensor, steps: int) -> torch.Tensor:
     return value.unsqueeze(1).expand(-1, steps, *value.shape[1:])
 
 
+def select_rows(batch: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
+    """``batch[index]`` for a ``(N, T)`` rollout (env rows), except that entries which only repeat
+    over time (a stride-0 time dimension: what :meth:`ActiveIdTrainer.collect` stores for the
+    env's constant keys, e.g. the nominal descriptions) stay expanded views of their indexed
+    first step. Plain indexing would copy them out ``T`` times; kept as views, the URMA networks
+    compute their description-only layers once per sequence instead of once per step."""
+    steps = batch.shape[1]
+    repeated = [
+        key
+        for key, value in batch.items(include_nested=True, leaves_only=True)
+        if value.dim() > 1 and value.shape[1] > 1 and value.stride(1) == 0
+    ]
+    sub = batch.exclude(*repeated)[index]
+    for key in repeated:
+        value = batch.get(key)[:, 0][index]
+        sub.set(key, _over_time(value, steps))
+    return sub
+
+
 def _empty_rollout(step: TensorDictBase, steps: int) -> TensorDictBase:
     """An uninitialized ``(N, steps)`` tensordict with the entries of one ``(N,)`` step."""
     n = step.batch_size[0]
@@ -334,6 +353,9 @@ class ActiveIdTrainer:
         buffer: TensorDictBase | None = None
         shared: dict = {}
         mirrored = [("next", k) for k in getattr(self.base_env, "episode_constant_keys", ())]
+        constant = [
+            k if isinstance(k, tuple) else (k,) for k in getattr(self.base_env, "constant_keys", ())
+        ]
         td = self.carry
         with set_exploration_type(ExplorationType.RANDOM):
             for t in range(steps):
@@ -344,13 +366,20 @@ class ActiveIdTrainer:
                     td.set(keys.ACTION, self._passive_action(td))
                 td, td_next = self.env.step_and_maybe_reset(td)
                 if buffer is None:
-                    shared = _constant_entries(td, getattr(self.base_env, "constant_keys", ()))
+                    shared = _constant_entries(td, constant)
                     buffer = _empty_rollout(td.exclude(*shared, *mirrored), steps)
                 for key, value in list(shared.items()):
                     if not _same_tensor(td.get(key), value):  # not shared after all: per step
                         buffer.set(key, _over_time(value, steps).clone())
                         del shared[key]
                 buffer[:, t] = td.exclude(*shared, *mirrored)
+                # TorchRL merges a partial reset into the carried step by copying every entry
+                # (torch.where(~reset, step, reset)). Where this step's "next" value was still
+                # the env's buffer, both sides of that merge are the buffer, so the copy holds
+                # its values: carry the buffer itself instead, and it stays shared.
+                for key in constant:
+                    if ("next", *key) in shared:
+                        td_next.set(key, shared[("next", *key)])
                 td = td_next
         self.carry = td
         for key, value in shared.items():
@@ -407,7 +436,7 @@ class ActiveIdTrainer:
             else:
                 perm = perms[epoch].to(self.device)
             for idx in perm.chunk(groups):
-                losses = self.minibatch_step(batch[idx])
+                losses = self.minibatch_step(select_rows(batch, idx))
                 for k, v in losses.items():
                     sums[k] = sums.get(k, 0.0) + v
                 count += 1
@@ -443,11 +472,13 @@ class ActiveIdTrainer:
         losses = self.id_loss(sub)
         total = cfg.loss.identification_coef * losses["loss_identification"]
         if self.actions == "policy":
-            flat = sub.reshape(-1)
+            # On the (n, T) minibatch as it is: flattening would copy the time-repeated entries
+            # (see select_rows) out T times.
             if cfg.loss.normalize_advantage and self.world_size > 1:
                 adv = self.ppo_loss.tensor_keys.advantage
-                flat.set(adv, distributed.standardize(flat.get(adv)))
-            ppo = self.ppo_loss(flat)
+                sub = sub.clone(recurse=False)
+                sub.set(adv, distributed.standardize(sub.get(adv)))
+            ppo = self.ppo_loss(sub)
             total = total + sum(v for k, v in ppo.items() if k.startswith("loss_"))
             kept = [k for k in ppo.keys() if k.startswith("loss_") or k in _PPO_DIAGNOSTICS]
             losses.update(ppo.select(*kept))
@@ -617,4 +648,11 @@ class ActiveIdTrainer:
             one = cuda_rng[0] if len(cuda_rng) == 1 else cuda_rng[self.device.index or 0]
             torch.cuda.set_rng_state(one, self.device)
         self.base_env.set_state(mine["env"])
-        self.carry = _unflat(mine["carry"], self.carry.batch_size, self.device)
+        carry = _unflat(mine["carry"], self.carry.batch_size, self.device)
+        # The env's constant entries are carried as its own buffers (as in an uninterrupted run,
+        # see collect), not as the checkpoint's copies of them: the rollouts then store them the
+        # same way, and the update computes the same floats.
+        for key in getattr(self.base_env, "constant_keys", ()):
+            if key in self.carry.keys(include_nested=True):
+                carry.set(key, self.carry.get(key))
+        self.carry = carry

@@ -37,7 +37,7 @@ import torch
 from timing import RECIPE_CONFIG, card_name, sync
 
 from activeid.config import load_cfg
-from activeid.training import ActiveIdTrainer, make_env_from_cfg
+from activeid.training import ActiveIdTrainer, make_env_from_cfg, select_rows
 
 DEFAULT_VARIANTS = (
     "",
@@ -58,8 +58,14 @@ def _minibatches(batch, groups: int, count: int, seed: int) -> list:
     out = []
     while len(out) < count:
         perm = torch.randperm(batch.shape[0], generator=gen).to(batch.device)
-        out += [batch[idx] for idx in perm.chunk(groups)]
+        out += [select_rows(batch, idx) for idx in perm.chunk(groups)]
     return out[:count]
+
+
+def _fresh(sub):
+    """A copy of minibatch ``sub`` for one step (a step may write into it), with its
+    time-repeated entries kept as expanded views, as the update hands them over."""
+    return select_rows(sub, torch.arange(sub.shape[0], device=sub.device))
 
 
 def time_variant(
@@ -73,11 +79,11 @@ def time_variant(
     warm_s = []
     for sub in minibatches[:warmup]:
         t0 = time.perf_counter()
-        trainer.minibatch_step(sub.clone())
+        trainer.minibatch_step(_fresh(sub))
         sync(dev)
         warm_s.append(time.perf_counter() - t0)
         print(f"    warm-up step {len(warm_s)}: {warm_s[-1]:.2f} s", flush=True)
-    timed = [sub.clone() for sub in minibatches[warmup:]]
+    timed = [_fresh(sub) for sub in minibatches[warmup:]]
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
     losses = []
@@ -114,10 +120,10 @@ def count_costs(trainer: ActiveIdTrainer, sub) -> dict[str, float]:
         return float(sum(e.flops for e in prof.key_averages() if e.flops))
 
     def identification() -> None:
-        trainer.id_loss(sub.clone())["loss_identification"].backward()
+        trainer.id_loss(_fresh(sub))["loss_identification"].backward()
 
     def ppo() -> None:
-        out = trainer.ppo_loss(sub.clone().reshape(-1))
+        out = trainer.ppo_loss(_fresh(sub))
         sum(v for k, v in out.items() if k.startswith("loss_")).backward()
 
     saved = [0]
@@ -128,8 +134,8 @@ def count_costs(trainer: ActiveIdTrainer, sub) -> dict[str, float]:
 
     costs = {"identifier_flop": flops(identification), "ppo_flop": flops(ppo)}
     with saved_tensors_hooks(pack, lambda t: t):
-        trainer.id_loss(sub.clone())
-        trainer.ppo_loss(sub.clone().reshape(-1))
+        trainer.id_loss(_fresh(sub))
+        trainer.ppo_loss(_fresh(sub))
     trainer.optimizer.zero_grad(set_to_none=True)
     costs["saved_bytes"] = float(saved[0])
     return costs

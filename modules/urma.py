@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
+import torch.nn.functional as F
 from tensordict.nn import InteractionType, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import distributions as D
@@ -73,6 +74,17 @@ def _orthogonal_(layer: nn.Linear, gain: float) -> nn.Linear:
     nn.init.orthogonal_(layer.weight, gain)
     nn.init.zeros_(layer.bias)
     return layer
+
+
+def _compact_repeats(x: torch.Tensor, trailing: int) -> torch.Tensor:
+    """``x`` with each leading dimension along which it only repeats (stride 0: an expanded view,
+    e.g. an episode's description over its time steps) narrowed to size 1; the last ``trailing``
+    dimensions are kept. A row-wise function of the result, combined with per-step tensors by
+    broadcasting, equals the function of ``x`` but is computed once per distinct row."""
+    for dim in range(x.dim() - trailing):
+        if x.stride(dim) == 0 and x.shape[dim] > 1:
+            x = x.narrow(dim, 0, 1)
+    return x
 
 
 def mlp(
@@ -185,17 +197,26 @@ class JointEncoder(nn.Module):
         """
         # Padded rows are zeroed on the way in and on the way out (torch.where, not a product): they
         # then contribute exactly 0, and even non-finite padding cannot leak NaN into gradients.
-        joint_mask = mask.unsqueeze(-1)
-        description = torch.where(joint_mask, description, 0.0)
+        joint_mask = _compact_repeats(mask, 1).unsqueeze(-1)
+        description = torch.where(joint_mask, _compact_repeats(description, 2), 0.0)
         state = torch.where(joint_mask, state, 0.0)
-        inputs = torch.cat([description, state], -1) if self.state_in_attention else description
-        logits = self.attention(inputs).clamp(-_TANH_CLIP, _TANH_CLIP)
+        first = self.attention[0]
+        if self.state_in_attention:
+            # The first Linear on [description, state], as two products: the description's share
+            # is computed once for descriptions that repeat over time (see _compact_repeats).
+            width = description.shape[-1]
+            hidden = F.linear(description, first.weight[:, :width]) + F.linear(
+                state, first.weight[:, width:], first.bias
+            )
+        else:
+            hidden = first(description)
+        logits = self.attention[1:](hidden).clamp(-_TANH_CLIP, _TANH_CLIP)
         attention = torch.softmax(logits / self.temperature, dim=-1)
         latent = self.state_latent(state)
         attention = torch.where(joint_mask, attention, 0.0)
         latent = torch.where(joint_mask, latent, 0.0)
         pooled = torch.einsum("...js,...jl->...sl", attention, latent).flatten(-2)
-        return pooled, attention, latent
+        return pooled, attention.expand(*latent.shape[:-1], attention.shape[-1]), latent
 
 
 class JointDecoder(nn.Module):
@@ -255,18 +276,26 @@ class JointDecoder(nn.Module):
             ``out`` ``(..., J, out_dim)`` (0 at padded joints) and the description latent
             ``(..., J, hidden_dim)``.
         """
-        description = torch.where(mask.unsqueeze(-1), description, 0.0)
+        # Descriptions that repeat over time (expanded views) go through the description MLP once
+        # per distinct row; the sum below broadcasts them over the steps (see _compact_repeats).
+        description = torch.where(
+            _compact_repeats(mask, 1).unsqueeze(-1), _compact_repeats(description, 2), 0.0
+        )
         desc_latent = self.description_latent(description)
-        joint_part = desc_latent
-        if self.state_latent_dim:
+        # joint_in on [stop_grad(state latent), description latent], as two products.
+        width = self.state_latent_dim
+        hidden = self.core_in(core).unsqueeze(-2) + F.linear(
+            desc_latent, self.joint_in.weight[:, width:]
+        )
+        if width:
             if state_latent is None:
                 raise ValueError(
                     "JointDecoder was built with state_latent_dim > 0: pass state_latent."
                 )
-            joint_part = torch.cat([state_latent.detach(), desc_latent], -1)
-        hidden = self.core_in(core).unsqueeze(-2) + self.joint_in(joint_part)
+            hidden = hidden + F.linear(state_latent.detach(), self.joint_in.weight[:, :width])
         out = self.head(hidden)
-        return torch.where(mask.unsqueeze(-1), out, 0.0), desc_latent
+        out = torch.where(mask.unsqueeze(-1), out, 0.0)
+        return out, desc_latent.expand(*out.shape[:-1], desc_latent.shape[-1])
 
 
 class URMA(nn.Module):
@@ -359,7 +388,9 @@ class URMA(nn.Module):
         core = self.core(torch.cat([pooled, general_state, general_description], -1))
         loc, desc_latent = self.decoder(core, joint_description, joint_mask, latent)
         loc = loc.squeeze(-1).clamp(-self.loc_clip, self.loc_clip)
-        log_std = self.log_std(desc_latent).squeeze(-1).clamp(*self.log_std_bounds)
+        # desc_latent may repeat over time (an expanded view): its head runs once per distinct row.
+        log_std = self.log_std(_compact_repeats(desc_latent, 2)).squeeze(-1)
+        log_std = log_std.clamp(*self.log_std_bounds)
         scale = torch.where(joint_mask, log_std.exp(), 1.0)
         return loc, scale
 

@@ -9,5 +9,5 @@ bash scripts/device_install.sh /tmp/s2
 export PYTHONPATH=/tmp/s2 PYTHONWARNINGS=ignore
 O=${OUT:-/tmp/out}; mkdir -p "$O"
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$O/card.txt"
-cd /tmp && python3 -P "$R/benchmarks/modules_throughput.py" --device cuda --num-envs 4096 --iters 5 \
+cd /tmp && python3 "$R/benchmarks/modules_throughput.py" --device cuda --num-envs 4096 --iters 5 \
   --compile "$@" 2>&1 | grep -v "^W\|^  warn" | tee "$O/modules_compile.txt"

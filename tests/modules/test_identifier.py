@@ -182,3 +182,34 @@ def test_identifier_key_overrides(obs_factory, sizes):
     assert "h" in primer.primers.keys()
     with pytest.raises(ValueError, match="valid"):
         make_identifier(keys={"hiden": "h"})
+
+
+def test_descriptions_repeated_over_time_give_the_same_predictions(obs_factory, sizes):
+    """In recurrent mode, descriptions given as stride-0 views over time (as the trainer's
+    rollouts hold them) give the predictions and gradients of the same values copied out per
+    step."""
+    net = _net(sizes)
+    seq = obs_factory([3, 5, 2], 5, time=6)
+    seq[K.IS_INIT] = torch.zeros(3, 6, 1, dtype=torch.bool)
+    seq[K.IS_INIT][:, 0] = True
+    seq[K.IDENTIFIER_HIDDEN] = torch.zeros(3, 6, 1, 32)
+    views = seq.clone()
+    for key in (K.NOMINAL_JOINT_DESCRIPTION, K.JOINT_MASK, K.NOMINAL_GENERAL_DESCRIPTION):
+        first = seq.get(key)[:, :1]
+        views.set(key, first.expand(-1, 6, *first.shape[2:]))
+    copies = views.apply(lambda v: v.contiguous())
+
+    def run(td):
+        net.zero_grad()
+        with set_recurrent_mode(True):
+            out = net(td)
+        pred_joint, pred_general = out[K.PRED_JOINT], out[K.PRED_GENERAL]
+        (pred_joint.square().sum() + pred_general.square().sum()).backward()
+        return pred_joint, pred_general, [p.grad.clone() for p in net.parameters()]
+
+    joint_v, general_v, grads_v = run(views)
+    joint_c, general_c, grads_c = run(copies)
+    torch.testing.assert_close(joint_v, joint_c, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(general_v, general_c, rtol=1e-5, atol=1e-6)
+    for a, b in zip(grads_v, grads_c, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)

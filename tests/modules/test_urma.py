@@ -248,3 +248,49 @@ def test_clip_ppo_loss_runs_on_actor_output(env_factory, sizes, distribution):
     assert all(p.grad is not None for p in critic.parameters())
     # On-policy data: the importance ratio is exactly 1 before any update.
     assert out["kl_approx"].abs().item() < 1e-5
+
+
+def _repeat_over_time(td, keys):
+    """``td`` with the ``keys`` replaced by their first step expanded over time (stride 0), as
+    the trainer's rollouts hold the env's constant entries."""
+    out = td.clone()
+    for key in keys:
+        value = td.get(key)[:, :1]
+        out.set(key, value.expand(-1, td.shape[1], *value.shape[2:]))
+    return out
+
+
+_REPEATED = (K.NOMINAL_JOINT_DESCRIPTION, K.JOINT_MASK, K.NOMINAL_GENERAL_DESCRIPTION)
+
+
+@pytest.mark.parametrize("state_in_attention", [True, False])
+def test_descriptions_repeated_over_time_are_computed_once(obs_factory, sizes, state_in_attention):
+    """Descriptions given as stride-0 views over time give the same outputs and parameter
+    gradients as the same values copied out per step, with fewer matrix-product FLOPs: the
+    description-only layers run once per sequence."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    torch.manual_seed(0)
+    actor = URMA(**sizes["actor"], state_in_attention=state_in_attention)
+    critic = URMACritic(**sizes["critic"], state_in_attention=state_in_attention)
+    views = _repeat_over_time(obs_factory([3, 5], 5, time=6), _REPEATED)
+    copies = views.apply(lambda v: v.contiguous())
+    assert views.get(K.NOMINAL_JOINT_DESCRIPTION).stride(1) == 0
+
+    def run(td):
+        actor.zero_grad(), critic.zero_grad()
+        with FlopCounterMode(display=False) as counter:
+            loc, scale = actor(*_inputs(td))
+            value = critic(*_inputs(td))
+            (loc.square().sum() + scale.sum() + value.sum()).backward()
+        grads = [p.grad.clone() for p in [*actor.parameters(), *critic.parameters()]]
+        return (loc, scale, value), grads, counter.get_total_flops()
+
+    out_v, grads_v, flops_v = run(views)
+    out_c, grads_c, flops_c = run(copies)
+    for a, b in zip(out_v, out_c, strict=True):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    for a, b in zip(grads_v, grads_c, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    assert flops_v < 0.8 * flops_c

@@ -14,7 +14,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from activeid import keys
 from activeid.checkpoint import load_checkpoint, save_checkpoint
 from activeid.config import ConfigError, load_cfg
-from activeid.training import ActiveIdTrainer
+from activeid.training import ActiveIdTrainer, select_rows
 
 ROOT = Path(__file__).resolve().parents[2]
 RECIPE = ROOT / "recipes" / "ppo_active_id.py"
@@ -250,9 +250,10 @@ def test_recipe_sigterm_writes_checkpoint_and_exits_cleanly(tmp_path: Path) -> N
 
 def test_collect_equals_stacked_steps_and_shares_constants():
     """The trainer writes steps into one buffer: the same data as stacking the steps, with the
-    env's constant entries stored once (stride 0 over time)."""
+    env's constant entries stored once (stride 0 over time), also across partial resets."""
     short = ["env.num_envs=4", "env.pool_size=8", "env.episode_length_s=0.2"]  # ends at 10 steps
     trainer = ActiveIdTrainer(load_cfg(CONFIG, [*TINY, *short, "logger.backend=''"]))
+    trainer.base_env.step_count[0] = 7  # env 0 ends alone at steps 3 and 13: partial resets
     env_state, carry = trainer.base_env.get_state(), trainer.carry.clone()
     torch.manual_seed(1)
     batch = trainer.collect(24)
@@ -271,7 +272,8 @@ def test_collect_equals_stacked_steps_and_shares_constants():
     assert set(batch.keys(True, True)) == set(reference.keys(True, True))
     for key in reference.keys(True, True):
         assert torch.equal(batch.get(key), reference.get(key)), key
-    assert reference.get(("next", keys.DONE)).any()  # the rollout crossed episode ends
+    done = reference.get(("next", keys.DONE)).squeeze(-1)
+    assert done[0, 2] and not done[1:, 2].any()  # the rollout crossed a partial reset
     for key in (keys.JOINT_MASK, keys.NOMINAL_JOINT_DESCRIPTION, ("next", *keys.JOINT_MASK)):
         assert batch.get(key).stride(1) == 0, key
     assert batch.get(keys.JOINT_STATE).stride(1) != 0
@@ -279,6 +281,22 @@ def test_collect_equals_stacked_steps_and_shares_constants():
     mirrored = (keys.TRUE_JOINT_DESCRIPTION, keys.TRUE_GENERAL_PHYSICAL, (keys.GROUND_TRUTH, "com"))
     for key in mirrored:
         assert batch.get(("next", *key)) is batch.get(key), key
+
+
+def test_select_rows_keeps_time_repeated_entries_as_views():
+    """Minibatch rows: the values of ``batch[index]``, with the entries that repeat over time
+    still stride-0 views (so the networks compute them once per sequence)."""
+    trainer = ActiveIdTrainer(load_cfg(CONFIG, [*TINY, "env.num_envs=4", "logger.backend=''"]))
+    batch = trainer.collect(8)
+    index = torch.tensor([3, 0, 2])
+    sub, reference = select_rows(batch, index), batch[index]
+    assert sub.batch_size == reference.batch_size == torch.Size([3, 8])
+    for key in reference.keys(True, True):
+        assert torch.equal(sub.get(key), reference.get(key)), key
+    repeated = [k for k, v in batch.items(True, True) if v.stride(1) == 0]
+    assert keys.NOMINAL_JOINT_DESCRIPTION in repeated
+    for key in repeated:
+        assert sub.get(key).stride(1) == 0 and reference.get(key).stride(1) != 0, key
 
 
 def test_collect_stores_per_step_an_entry_that_stops_being_shared():
@@ -302,3 +320,7 @@ def test_collect_stores_per_step_an_entry_that_stops_being_shared():
     assert stored.stride(1) != 0
     torch.testing.assert_close(stored[:, :3], before[:, None].expand(-1, 3, -1))
     torch.testing.assert_close(stored[:, 3:], 2 * before[:, None].expand(-1, 3, -1))
+    # The root side is the previous step's "next": the new value from the 5th step on.
+    root = batch.get(keys.NOMINAL_GENERAL_DESCRIPTION)
+    torch.testing.assert_close(root[:, :4], before[:, None].expand(-1, 4, -1))
+    torch.testing.assert_close(root[:, 4:], 2 * before[:, None].expand(-1, 2, -1))
