@@ -162,23 +162,38 @@ def _over_time(value: torch.Tensor, steps: int) -> torch.Tensor:
     return value.unsqueeze(1).expand(-1, steps, *value.shape[1:])
 
 
-def select_rows(batch: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
-    """``batch[index]`` for a ``(N, T)`` rollout (env rows), except that entries which only repeat
-    over time (a stride-0 time dimension: what :meth:`ActiveIdTrainer.collect` stores for the
-    env's constant keys, e.g. the nominal descriptions) stay expanded views of their indexed
-    first step. Plain indexing would copy them out ``T`` times; kept as views, the URMA networks
-    compute their description-only layers once per sequence instead of once per step."""
-    steps = batch.shape[1]
+def split_repeated(batch: TensorDictBase) -> TensorDictBase:
+    """A ``(N, T)`` rollout as a ``(N,)`` tensordict: ``"steps"`` holds the per-step entries
+    ``(N, T)``, ``"first"`` the first step of the entries that only repeat over time (a stride-0
+    time dimension: what :meth:`ActiveIdTrainer.collect` stores for the env's constant keys,
+    e.g. the nominal descriptions). :func:`join_repeated` undoes it."""
     repeated = [
         key
         for key, value in batch.items(include_nested=True, leaves_only=True)
         if value.dim() > 1 and value.shape[1] > 1 and value.stride(1) == 0
     ]
-    sub = batch.exclude(*repeated)[index]
-    for key in repeated:
-        value = batch.get(key)[:, 0][index]
-        sub.set(key, _over_time(value, steps))
-    return sub
+    first = batch.select(*repeated).apply(lambda v: v[:, 0], batch_size=batch.shape[:1])
+    return TensorDict(
+        {"steps": batch.exclude(*repeated), "first": first}, batch_size=batch.shape[:1]
+    )
+
+
+def join_repeated(packed: TensorDictBase) -> TensorDictBase:
+    """The ``(N, T)`` rollout of :func:`split_repeated`, the repeated entries as expanded views
+    of their first step (no copy)."""
+    steps = packed.get("steps")
+    out = steps.copy()
+    for key, value in packed.get("first").items(include_nested=True, leaves_only=True):
+        out.set(key, _over_time(value, steps.shape[1]))
+    return out
+
+
+def select_rows(batch: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
+    """``batch[index]`` for a ``(N, T)`` rollout (env rows), except that entries which only repeat
+    over time (see :func:`split_repeated`) stay expanded views of their indexed first step.
+    Plain indexing would copy them out ``T`` times; kept as views, the URMA networks compute
+    their description-only layers once per sequence instead of once per step."""
+    return join_repeated(split_repeated(batch)[index])
 
 
 def _empty_rollout(step: TensorDictBase, steps: int) -> TensorDictBase:
@@ -281,7 +296,11 @@ class ActiveIdTrainer:
         if graph_update:
             from tensordict.nn import CudaGraphModule
 
-            self._graph_step = CudaGraphModule(self._minibatch_losses, warmup=3)
+            # The step reads the minibatch split (split_repeated): a graph copies its inputs
+            # into static buffers, which would turn the time-repeated views into full copies.
+            self._graph_step = CudaGraphModule(
+                lambda packed: self._minibatch_losses(join_repeated(packed)), warmup=3
+            )
         n, t = cfg.env.num_envs, cfg.collector.rollout_steps
         self.frames_per_iteration = n * t  # over all ranks: env.num_envs is the total
         self.total_iterations = max(1, cfg.collector.total_frames // self.frames_per_iteration)
@@ -458,7 +477,7 @@ class ActiveIdTrainer:
         a warning."""
         if self._graph_step is not None:
             try:
-                return dict(self._graph_step(sub).items())
+                return dict(self._graph_step(split_repeated(sub)).items())
             except (RuntimeError, ValueError) as err:  # capture failed, or a minibatch's shape
                 warnings.warn(
                     f"CUDA-graph capture of the update step failed ({err}); running it eagerly",

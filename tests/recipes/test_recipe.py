@@ -14,7 +14,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from activeid import keys
 from activeid.checkpoint import load_checkpoint, save_checkpoint
 from activeid.config import ConfigError, load_cfg
-from activeid.training import ActiveIdTrainer, select_rows
+from activeid.training import ActiveIdTrainer, join_repeated, select_rows, split_repeated
 
 ROOT = Path(__file__).resolve().parents[2]
 RECIPE = ROOT / "recipes" / "ppo_active_id.py"
@@ -297,6 +297,14 @@ def test_select_rows_keeps_time_repeated_entries_as_views():
     assert keys.NOMINAL_JOINT_DESCRIPTION in repeated
     for key in repeated:
         assert sub.get(key).stride(1) == 0 and reference.get(key).stride(1) != 0, key
+    # The split that the CUDA-graph update step reads: (N,) rows, repeated entries once per row.
+    packed = split_repeated(batch)
+    assert packed.batch_size == torch.Size([4])
+    assert packed.get(("first", *keys.NOMINAL_JOINT_DESCRIPTION)).dim() == 3  # (N, J, Dj)
+    joined = join_repeated(packed)
+    for key in batch.keys(True, True):
+        assert torch.equal(joined.get(key), batch.get(key)), key
+        assert (joined.get(key).stride(1) == 0) == (key in repeated), key
 
 
 def test_collect_stores_per_step_an_entry_that_stops_being_shared():

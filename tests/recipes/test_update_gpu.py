@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from activeid.config import load_cfg
-from activeid.training import ActiveIdTrainer
+from activeid.training import ActiveIdTrainer, select_rows
 
 pytestmark = [
     pytest.mark.gpu,
@@ -43,24 +43,35 @@ def _update_batch(trainer: ActiveIdTrainer):
     return batch.select(*trainer.update_keys(), strict=False)
 
 
-def test_graph_update_steps_match_eager_steps_and_read_the_lr() -> None:
+def _rows(batch, start: int, stop: int):
+    """Minibatch rows as the update cuts them (time-repeated entries kept as views)."""
+    return select_rows(batch, torch.arange(start, stop, device=batch.device))
+
+
+@pytest.mark.parametrize("gru", ["scan", "triton"])
+def test_graph_update_steps_match_eager_steps_and_read_the_lr(gru: str) -> None:
     """Six minibatch steps replayed from a CUDA graph (three warm-up, capture, replays) give the
     eager steps' losses and parameters; the replay reads the learning rate set after capture."""
-    eager = _trainer("identifier.recurrent_backend=triton")
-    graph = _trainer("identifier.recurrent_backend=triton", "update_cudagraph=true")
+    eager = _trainer(f"identifier.recurrent_backend={gru}")
+    graph = _trainer(f"identifier.recurrent_backend={gru}", "update_cudagraph=true")
     for a, b in zip(eager.params, graph.params, strict=True):
         assert torch.equal(a, b)  # same seed, same initial weights
     batch = _update_batch(eager)
-    subs = [batch[:4], batch[4:]] * 3
-    loss_eager = torch.stack([eager.minibatch_step(s.clone())["loss_identification"] for s in subs])
-    loss_graph = torch.stack([graph.minibatch_step(s.clone())["loss_identification"] for s in subs])
+    assert batch.get(("obs", "joint_description")).stride(1) == 0
+    cuts = [(0, 4), (4, 8)] * 3
+    loss_eager = torch.stack(
+        [eager.minibatch_step(_rows(batch, *c))["loss_identification"] for c in cuts]
+    )
+    loss_graph = torch.stack(
+        [graph.minibatch_step(_rows(batch, *c))["loss_identification"] for c in cuts]
+    )
     assert graph._graph_step is not None, "the capture failed and the step fell back to eager"
     torch.testing.assert_close(loss_graph, loss_eager, rtol=1e-4, atol=1e-6)
     for a, b in zip(eager.params, graph.params, strict=True):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
     before = [p.detach().clone() for p in graph.params]
     graph._set_lr(0.0)
-    graph.minibatch_step(subs[0].clone())
+    graph.minibatch_step(_rows(batch, 0, 4))
     for p, q in zip(graph.params, before, strict=True):
         assert torch.equal(p, q)
 
