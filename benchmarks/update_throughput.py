@@ -41,13 +41,16 @@ from activeid.training import ActiveIdTrainer, make_env_from_cfg, select_rows
 
 DEFAULT_VARIANTS = (
     "",
+    "update_cudagraph=true identifier.recurrent_backend=scan",
+    "amp=true update_cudagraph=true identifier.recurrent_backend=scan",
+    "amp=true",
+    "compile=true",
+    "identifier.recurrent_backend=scan",
+    # The triton GRU compiles and autotunes its kernels on first use; its first H100 run had not
+    # finished warming up after ~200 s (see results/update_throughput_h100_*): last.
     "identifier.recurrent_backend=triton",
     "update_cudagraph=true identifier.recurrent_backend=triton",
-    "amp=true update_cudagraph=true identifier.recurrent_backend=triton",
-    "amp=true",
-    "identifier.recurrent_backend=scan",
-    "compile=true",
-    "amp=true compile=true update_cudagraph=true identifier.recurrent_backend=triton",
+    "amp=true compile=true update_cudagraph=true identifier.recurrent_backend=scan",
 )
 
 
