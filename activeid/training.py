@@ -162,6 +162,14 @@ def _over_time(value: torch.Tensor, steps: int) -> torch.Tensor:
     return value.unsqueeze(1).expand(-1, steps, *value.shape[1:])
 
 
+def _explained_variance(target: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    """``1 - Var(target - value) / Var(target)`` over every sample (0-d)."""
+    target, value = target.detach(), value.detach()
+    eps = torch.finfo(target.dtype).eps
+    residual = torch.var(target - value, correction=0)
+    return 1.0 - residual / (torch.var(target, correction=0) + eps)
+
+
 def split_repeated(batch: TensorDictBase) -> TensorDictBase:
     """A ``(N, T)`` rollout as a ``(N,)`` tensordict: ``"steps"`` holds the per-step entries
     ``(N, T)``, ``"first"`` the first step of the entries that only repeat over time (a stride-0
@@ -269,7 +277,12 @@ class ActiveIdTrainer:
             loss_critic_type="l2",
             # Several processes: the trainer normalizes over all ranks' minibatches instead.
             normalize_advantage=cfg.loss.normalize_advantage and self.world_size == 1,
+            # TorchRL takes the variances over the first dimension only, which on an (n, T)
+            # minibatch is per time step: the trainer computes it over the minibatch instead.
+            log_explained_variance=False,
         )
+        self._critic_values: list[torch.Tensor] | None = None  # a list while the PPO loss runs
+        self.ppo_loss.critic_network.register_forward_hook(self._keep_critic_value)
         # Values come from values() (chunked critic passes), so GAE runs without a network.
         self.gae = GAE(
             gamma=cfg.loss.gamma, lmbda=cfg.loss.lmbda, value_network=None, average_gae=False
@@ -497,10 +510,17 @@ class ActiveIdTrainer:
                 adv = self.ppo_loss.tensor_keys.advantage
                 sub = sub.clone(recurse=False)
                 sub.set(adv, distributed.standardize(sub.get(adv)))
-            ppo = self.ppo_loss(sub)
+            self._critic_values = []
+            try:
+                ppo = self.ppo_loss(sub)
+            finally:
+                values, self._critic_values = self._critic_values, None
             total = total + sum(v for k, v in ppo.items() if k.startswith("loss_"))
             kept = [k for k in ppo.keys() if k.startswith("loss_") or k in _PPO_DIAGNOSTICS]
             losses.update(ppo.select(*kept))
+            if values:
+                target = sub.get(self.ppo_loss.tensor_keys.value_target)
+                losses["explained_variance"] = _explained_variance(target, values[-1])
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         distributed.all_reduce_grads(self.params)  # mean over ranks (no-op in one process)
@@ -509,6 +529,12 @@ class ActiveIdTrainer:
         out = {k: v.detach().float().mean() for k, v in losses.items()}
         out["grad_norm"] = grad_norm.detach().float()
         return TensorDict(out, batch_size=[], device=self.device)
+
+    def _keep_critic_value(self, module: Any, args: Any, output: TensorDictBase) -> None:
+        """Forward hook of the PPO loss's critic: while the loss runs, keeps its value estimate
+        (detached) for the explained variance."""
+        if self._critic_values is not None:
+            self._critic_values.append(output.get(self.ppo_loss.tensor_keys.value).detach())
 
     def update_keys(self) -> list:
         """Rollout keys the PPO and identification losses read once GAE has run."""

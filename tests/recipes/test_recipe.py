@@ -332,3 +332,22 @@ def test_collect_stores_per_step_an_entry_that_stops_being_shared():
     root = batch.get(keys.NOMINAL_GENERAL_DESCRIPTION)
     torch.testing.assert_close(root[:, :4], before[:, None].expand(-1, 4, -1))
     torch.testing.assert_close(root[:, 4:], 2 * before[:, None].expand(-1, 2, -1))
+
+
+def test_update_diagnostics_are_over_the_whole_minibatch():
+    """The PPO loss runs on the (n, T) minibatch (no flattened copy); its explained variance is
+    still the one over every sample, as TorchRL computes it on the flattened minibatch."""
+    from torchrl.objectives import ClipPPOLoss
+
+    trainer = ActiveIdTrainer(load_cfg(CONFIG, [*TINY, "env.num_envs=4", "logger.backend=''"]))
+    batch = trainer.collect(8)
+    trainer.reward(batch)
+    trainer.advantages(batch)
+    batch = batch.select(*trainer.update_keys(), strict=False)
+    index = torch.tensor([0, 2])
+    flat = ClipPPOLoss(trainer.actor, trainer.critic, loss_critic_type="l2")(
+        batch[index].reshape(-1)
+    )
+    out = trainer.minibatch_step(select_rows(batch, index))
+    torch.testing.assert_close(out["explained_variance"], flat["explained_variance"].squeeze())
+    assert out["explained_variance"].shape == ()
