@@ -67,8 +67,6 @@ __all__ = [
     "mlp",
 ]
 
-_TANH_CLIP = 1.0 - 1e-8
-
 
 def _orthogonal_(layer: nn.Linear, gain: float) -> nn.Linear:
     nn.init.orthogonal_(layer.weight, gain)
@@ -210,12 +208,13 @@ class JointEncoder(nn.Module):
             )
         else:
             hidden = first(description)
-        logits = self.attention[1:](hidden).clamp(-_TANH_CLIP, _TANH_CLIP)
+        logits = self.attention[1:](hidden)  # in [-1, 1]: the MLP ends with a tanh
         attention = torch.softmax(logits / self.temperature, dim=-1)
-        latent = self.state_latent(state)
-        attention = torch.where(joint_mask, attention, 0.0)
-        latent = torch.where(joint_mask, latent, 0.0)
+        latent = torch.where(joint_mask, self.state_latent(state), 0.0)
+        # Padded joints' latents are 0, so their (finite) attention adds exactly 0 to the pool; the
+        # attention is zeroed there for the caller only, outside the pooled sum's autograd inputs.
         pooled = torch.einsum("...js,...jl->...sl", attention, latent).flatten(-2)
+        attention = torch.where(joint_mask, attention, 0.0)
         return pooled, attention.expand(*latent.shape[:-1], attention.shape[-1]), latent
 
 
