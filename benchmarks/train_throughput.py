@@ -26,7 +26,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
-from timing import RECIPE_CONFIG, card_name, sync
+from timing import RECIPE_CONFIG, card_name, print_profile, sync
 
 from activeid.actuation import joint_targets
 from activeid.config import load_cfg
@@ -130,19 +130,11 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
 def profile_iteration(cfg_args: list[str], rows: int = 25) -> None:
     """Print the ops that take the most device (CUDA) or CPU time in one iteration, after a
     warm-up iteration."""
-    from torch.profiler import ProfilerActivity, profile
-
     trainer = ActiveIdTrainer(load_cfg(RECIPE_CONFIG, cfg_args))
     trainer.iteration_step()
-    cuda = trainer.device.type == "cuda"
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
-    sync(trainer.device)
-    with profile(activities=activities) as prof:
-        trainer.iteration_step()
-        sync(trainer.device)
-    sort = "self_cuda_time_total" if cuda else "self_cpu_time_total"
-    print(f"\nprofile of one iteration ({' '.join(cfg_args)}), sorted by {sort}:")
-    print(prof.key_averages().table(sort_by=sort, row_limit=rows, max_name_column_width=60))
+    print_profile(
+        trainer.iteration_step, trainer.device, f"iteration ({' '.join(cfg_args)})", rows=rows
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -34,7 +34,7 @@ import time
 from collections.abc import Sequence
 
 import torch
-from timing import RECIPE_CONFIG, card_name, sync
+from timing import RECIPE_CONFIG, card_name, print_profile, sync
 
 from activeid.config import load_cfg
 from activeid.training import ActiveIdTrainer, make_env_from_cfg, select_rows
@@ -97,7 +97,14 @@ def time_variant(
     sync(dev)
     wall = time.perf_counter() - t0
     if profile:
-        _profile(trainer, timed[: min(4, len(timed))])
+        profiled = timed[: min(4, len(timed))]
+        print_profile(
+            lambda: [trainer.minibatch_step(sub) for sub in profiled],
+            dev,
+            "minibatch steps",
+            calls=len(profiled),
+            rows=30,
+        )
     cfg = trainer.cfg
     steps_per_update = cfg.loss.ppo_epochs * cfg.loss.num_minibatches
     return {
@@ -142,33 +149,6 @@ def count_costs(trainer: ActiveIdTrainer, sub) -> dict[str, float]:
     trainer.optimizer.zero_grad(set_to_none=True)
     costs["saved_bytes"] = float(saved[0])
     return costs
-
-
-def _profile(trainer: ActiveIdTrainer, minibatches: list, rows: int = 30) -> None:
-    """Print the ops with the most device (CUDA) or CPU time over ``minibatches`` steps, and how
-    busy the device was."""
-    from torch.profiler import ProfilerActivity, profile
-
-    cuda = trainer.device.type == "cuda"
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
-    sync(trainer.device)
-    t0 = time.perf_counter()
-    with profile(activities=activities) as prof:
-        for sub in minibatches:
-            trainer.minibatch_step(sub)
-        sync(trainer.device)
-    wall = time.perf_counter() - t0
-    averages = prof.key_averages()
-    sort = "self_device_time_total" if cuda else "self_cpu_time_total"
-    print(f"\nprofile of {len(minibatches)} minibatch steps, sorted by {sort}:")
-    print(averages.table(sort_by=sort, row_limit=rows, max_name_column_width=60))
-    if cuda:
-        launches = sum(e.count for e in averages if e.key in ("cudaLaunchKernel", "cuLaunchKernel"))
-        busy = sum(e.self_device_time_total for e in averages) / 1e6
-        print(
-            f"device busy {busy:.3f} s of {wall:.3f} s profiled wall ({busy / wall:.0%}); "
-            f"{launches / len(minibatches):.0f} kernel launches per minibatch"
-        )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
