@@ -132,8 +132,9 @@ def compile_networks(actor: Any, critic: Any, identifier: Any) -> None:
         body.compile()
 
 
-_PPO_DIAGNOSTICS = ("kl_approx", "clip_fraction", "entropy", "explained_variance")
-"""ClipPPOLoss outputs logged beside its ``loss_*`` entries."""
+_PPO_DIAGNOSTICS = ("kl_approx", "clip_fraction", "entropy")
+"""ClipPPOLoss outputs logged beside its ``loss_*`` entries (the explained variance is the
+trainer's own, see ``_minibatch_losses``)."""
 
 
 def _same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
