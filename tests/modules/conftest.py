@@ -174,6 +174,22 @@ def obs_factory() -> Callable[..., TensorDict]:
     return make_obs
 
 
+def repeat_over_time(td: TensorDict) -> TensorDict:
+    """``(N, T)`` observations whose nominal descriptions and joint mask are their first step
+    expanded over time (stride 0), as the trainer's rollouts hold the env's constant entries."""
+    out = td.clone()
+    for key in (K.NOMINAL_JOINT_DESCRIPTION, K.JOINT_MASK, K.NOMINAL_GENERAL_DESCRIPTION):
+        first = td.get(key)[:, :1]
+        out.set(key, first.expand(-1, td.shape[1], *first.shape[2:]))
+    return out
+
+
+@pytest.fixture
+def repeated_obs() -> Callable[[TensorDict], TensorDict]:
+    """:func:`repeat_over_time`."""
+    return repeat_over_time
+
+
 @pytest.fixture
 def env_factory() -> Callable[..., TransformedEnv]:
     """Build a :class:`DummyLeggedEnv` with ``InitTracker`` and optional extra transforms."""

@@ -184,7 +184,9 @@ def test_identifier_key_overrides(obs_factory, sizes):
         make_identifier(keys={"hiden": "h"})
 
 
-def test_descriptions_repeated_over_time_give_the_same_predictions(obs_factory, sizes):
+def test_descriptions_repeated_over_time_give_the_same_predictions(
+    obs_factory, repeated_obs, sizes
+):
     """In recurrent mode, descriptions given as stride-0 views over time (as the trainer's
     rollouts hold them) give the predictions and gradients of the same values copied out per
     step."""
@@ -193,10 +195,7 @@ def test_descriptions_repeated_over_time_give_the_same_predictions(obs_factory, 
     seq[K.IS_INIT] = torch.zeros(3, 6, 1, dtype=torch.bool)
     seq[K.IS_INIT][:, 0] = True
     seq[K.IDENTIFIER_HIDDEN] = torch.zeros(3, 6, 1, 32)
-    views = seq.clone()
-    for key in (K.NOMINAL_JOINT_DESCRIPTION, K.JOINT_MASK, K.NOMINAL_GENERAL_DESCRIPTION):
-        first = seq.get(key)[:, :1]
-        views.set(key, first.expand(-1, 6, *first.shape[2:]))
+    views = repeated_obs(seq)
     copies = views.apply(lambda v: v.contiguous())
 
     def run(td):

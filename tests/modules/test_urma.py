@@ -250,21 +250,10 @@ def test_clip_ppo_loss_runs_on_actor_output(env_factory, sizes, distribution):
     assert out["kl_approx"].abs().item() < 1e-5
 
 
-def _repeat_over_time(td, keys):
-    """``td`` with the ``keys`` replaced by their first step expanded over time (stride 0), as
-    the trainer's rollouts hold the env's constant entries."""
-    out = td.clone()
-    for key in keys:
-        value = td.get(key)[:, :1]
-        out.set(key, value.expand(-1, td.shape[1], *value.shape[2:]))
-    return out
-
-
-_REPEATED = (K.NOMINAL_JOINT_DESCRIPTION, K.JOINT_MASK, K.NOMINAL_GENERAL_DESCRIPTION)
-
-
 @pytest.mark.parametrize("state_in_attention", [True, False])
-def test_descriptions_repeated_over_time_are_computed_once(obs_factory, sizes, state_in_attention):
+def test_descriptions_repeated_over_time_are_computed_once(
+    obs_factory, repeated_obs, sizes, state_in_attention
+):
     """Descriptions given as stride-0 views over time give the same outputs and parameter
     gradients as the same values copied out per step, with fewer matrix-product FLOPs: the
     description-only layers run once per sequence."""
@@ -273,7 +262,7 @@ def test_descriptions_repeated_over_time_are_computed_once(obs_factory, sizes, s
     torch.manual_seed(0)
     actor = URMA(**sizes["actor"], state_in_attention=state_in_attention)
     critic = URMACritic(**sizes["critic"], state_in_attention=state_in_attention)
-    views = _repeat_over_time(obs_factory([3, 5], 5, time=6), _REPEATED)
+    views = repeated_obs(obs_factory([3, 5], 5, time=6))
     copies = views.apply(lambda v: v.contiguous())
     assert views.get(K.NOMINAL_JOINT_DESCRIPTION).stride(1) == 0
 
