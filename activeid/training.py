@@ -452,11 +452,7 @@ class ActiveIdTrainer:
         with ``torch.randperm``); minibatch ``k`` is chunk ``k`` of it, on every rank."""
         cfg = self.cfg
         self._set_lr(self._lr())
-        if self.actions == "policy":
-            self.advantages(batch)
-        # Only what the losses read goes into the minibatches: the rollout also holds the
-        # "next" step, physical targets and ground truth, several times the size.
-        batch = batch.select(*self.update_keys(), strict=False)
+        batch = self.update_batch(batch)
         n = batch.shape[0]
         groups = min(cfg.loss.num_minibatches, n)
         # Summed on the device and read once at the end: a host read per minibatch would stall
@@ -475,6 +471,15 @@ class ActiveIdTrainer:
                 count += 1
         values = torch.stack(list(sums.values())).div(count).tolist()
         return dict(zip(sums, values, strict=True))
+
+    def update_batch(self, batch: TensorDictBase) -> TensorDictBase:
+        """What :meth:`update` cuts its minibatches from: GAE on the ``(N, T)`` rollout (in
+        place; policy actions only), then only the :meth:`update_keys` entries."""
+        if self.actions == "policy":
+            self.advantages(batch)
+        # Only what the losses read goes into the minibatches: the rollout also holds the
+        # "next" step, physical targets and ground truth, several times the size.
+        return batch.select(*self.update_keys(), strict=False)
 
     def _set_lr(self, lr: float) -> None:
         for group in self.optimizer.param_groups:

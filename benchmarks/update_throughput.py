@@ -188,8 +188,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     collector = ActiveIdTrainer(cfg, env=env)
     batch = collector.collect(cfg.collector.rollout_steps)
     collector.reward(batch)
-    collector.advantages(batch)
-    batch = batch.select(*collector.update_keys(), strict=False)
+    batch = collector.update_batch(batch)
     groups = min(cfg.loss.num_minibatches, batch.shape[0])
     minibatches = _minibatches(batch, groups, args.warmup + args.steps, cfg.seed)
     print(

@@ -186,8 +186,7 @@ def test_failed_update_capture_falls_back_to_the_eager_step() -> None:
     tried._graph_step = failing_capture
     batch = plain.collect(cfg.collector.rollout_steps)
     plain.reward(batch)
-    plain.advantages(batch)
-    batch = batch.select(*plain.update_keys(), strict=False)
+    batch = plain.update_batch(batch)
     with pytest.warns(UserWarning, match="running it eagerly"):
         first = tried.minibatch_step(batch.clone())
     assert tried._graph_step is None
@@ -342,8 +341,7 @@ def test_update_diagnostics_are_over_the_whole_minibatch():
     trainer = ActiveIdTrainer(load_cfg(CONFIG, [*TINY, "env.num_envs=4", "logger.backend=''"]))
     batch = trainer.collect(8)
     trainer.reward(batch)
-    trainer.advantages(batch)
-    batch = batch.select(*trainer.update_keys(), strict=False)
+    batch = trainer.update_batch(batch)
     index = torch.tensor([0, 2])
     flat = ClipPPOLoss(trainer.actor, trainer.critic, loss_critic_type="l2")(
         batch[index].reshape(-1)

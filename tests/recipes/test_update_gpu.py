@@ -39,8 +39,7 @@ def _trainer(*extra: str) -> ActiveIdTrainer:
 def _update_batch(trainer: ActiveIdTrainer):
     batch = trainer.collect(trainer.cfg.collector.rollout_steps)
     trainer.reward(batch)
-    trainer.advantages(batch)
-    return batch.select(*trainer.update_keys(), strict=False)
+    return trainer.update_batch(batch)
 
 
 def _rows(batch, start: int, stop: int):
