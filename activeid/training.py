@@ -45,9 +45,11 @@ from activeid import distributed, keys
 from activeid.envs.legged_env import EnvCfg, LeggedEnv
 from activeid.randomization import RandomizationCfg
 
-#: Samples per network call when a whole rollout is scored at once (r_id, values for GAE): keeps
-#: the per-joint activations of a paper-scale rollout (16384 x 128 steps) to a few GiB.
-INFERENCE_BATCH = 2**18
+#: Samples per network call when a whole rollout is scored at once (r_id, values for GAE). The
+#: per-joint activations are ~15 KB a sample at paper network sizes (one (samples, 29 joints, 128)
+#: float32 tensor alone is 15 KB a sample): 2**16 keeps a call to ~1 GiB per such tensor, where
+#: 2**18 made a 4096-env H100 iteration peak at 29 GiB and 8192 envs run out of memory.
+INFERENCE_BATCH = 2**16
 
 
 def make_env_from_cfg(

@@ -39,18 +39,21 @@ from timing import RECIPE_CONFIG, card_name, print_profile, sync
 from activeid.config import load_cfg
 from activeid.training import ActiveIdTrainer, make_env_from_cfg, select_rows
 
+#: Variants name every option they rely on, so that they mean the same whatever the recipe's
+#: defaults (``backend=warp`` itself turns on the graph step with the scan GRU).
+EAGER = "update_cudagraph=false identifier.recurrent_backend=pad"
+GRAPH = "update_cudagraph=true identifier.recurrent_backend=scan"
 DEFAULT_VARIANTS = (
-    "",
-    "update_cudagraph=true identifier.recurrent_backend=scan",
-    "amp=true update_cudagraph=true identifier.recurrent_backend=scan",
-    "amp=true",
-    "compile=true",
-    "identifier.recurrent_backend=scan",
-    # The triton GRU compiles and autotunes its kernels on first use; its first H100 run had not
-    # finished warming up after ~200 s (see results/update_throughput_h100_*): last.
-    "identifier.recurrent_backend=triton",
+    EAGER,
+    GRAPH,
+    f"{GRAPH} compile=true",
+    f"{EAGER} compile=true",
+    f"{GRAPH} amp=true",
+    "update_cudagraph=false identifier.recurrent_backend=scan",
+    # The triton GRU compiles and autotunes its kernels on first use; on the H100 its first runs
+    # had not finished warming up after ~120-200 s (see results/update_throughput_h100_*): last.
+    "update_cudagraph=false identifier.recurrent_backend=triton",
     "update_cudagraph=true identifier.recurrent_backend=triton",
-    "amp=true compile=true update_cudagraph=true identifier.recurrent_backend=scan",
 )
 
 
@@ -209,14 +212,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows = []
     for variant in args.variants:
         items = variant.split()
-        print(f"  {variant or 'eager'}: building and warming up", flush=True)
+        print(f"  {variant or 'recipe defaults'}: building and warming up", flush=True)
         try:
             r = time_variant(base + items, env, minibatches, args.warmup, args.profile)
         except Exception as err:  # a variant this machine cannot run (e.g. no triton)
-            print(f"  variant {variant or 'eager'!r} failed: {type(err).__name__}: {err}")
+            print(f"  variant {variant or 'recipe defaults'!r} failed: {type(err).__name__}: {err}")
             continue
-        rows.append((variant or "eager", r))
-        print(f"  {variant or 'eager'}: {r['wall_ms']:.1f} ms per minibatch", flush=True)
+        rows.append((variant or "recipe defaults", r))
+        print(f"  {variant or 'recipe defaults'}: {r['wall_ms']:.1f} ms per minibatch", flush=True)
     print(
         "\n| variant | wall ms / minibatch | host ms / minibatch | update s / iteration "
         "| steps/s bound by the update | peak GiB | mean loss_identification |"

@@ -8,13 +8,14 @@
 #            with the first call's seconds (triton compiles and autotunes on first use);
 #   split    issue 6: a paper-scale iteration at 4096 envs, its time split, then a torch.profiler
 #            table of one such iteration (the table comes back even if the profile is cut short);
-#   base     issue 6: the split of a paper-scale iteration at 4096 envs, without the profile;
+#   base     issue 6: the split of a paper-scale iteration at 4096 envs, without the profile
+#            (the recipe's warp defaults: graphed update step on the scan GRU, graphed pool resets);
+#   eager    issue 6: the same with every CUDA graph off (the baseline the graphs are measured by);
 #   update   issue 6: one minibatch step of the update, variant against variant (update_throughput.py;
 #            $VARIANTS, if set, names them: VARIANTS='"" "amp=true"');
-#   fast     issue 6: the iteration with the fast update (bf16, CUDA-graph update step on the
-#            $FAST_GRU GRU backend (default scan), CUDA-graph rollout policy and pool resets) at
-#            $FAST_ENVS envs (default 4096 8192 16384; minibatches of 256 envs), with the split and
-#            peak memory;
+#   fast     issue 6: the iteration with the recipe's warp defaults plus the CUDA-graph rollout
+#            policy, at $FAST_ENVS envs (default 4096 8192 16384; minibatches of 256 envs), with
+#            the split and peak memory;
 #   memory   issue 6: the split and peak memory at 8192 and 16384 envs (minibatches of 256 envs);
 #   modules  issue 4: the modules with and without torch.compile;
 #   amp      issue 6: the iteration with bf16 autocast, then also with the rollout policy as a CUDA graph;
@@ -28,14 +29,16 @@
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
-FAST="amp=true update_cudagraph=true identifier.recurrent_backend=${FAST_GRU:-scan} cudagraph_policy=true env.graph_resets=true"
+FAST="cudagraph_policy=true"
+EAGER="update_cudagraph=false identifier.recurrent_backend=pad env.graph_resets=false"
 eb="python3 benchmarks/env_throughput.py --backend warp --device cuda --steps 40 --repeats 1 --no-rollout"
-for it in ${@:-warm gru split base update fast envgraph modules amp env memory tests}; do
+for it in ${@:-warm gru split base eager update fast envgraph modules amp env memory tests}; do
   case "$it" in
     warm) item warm 240 8 $eb --robots go2 anymal_c g1 t1 --num-envs 64 --steps 5 --warmup 2 ;;
     gru) item gru 200 40 python3 benchmarks/gru_backends.py ;;
     split) item train_4096 330 70 $tt --profile ;;
     base) item train_4096_base 150 7 $tt ;;
+    eager) item train_4096_eager 150 7 $tt $EAGER ;;
     update) eval "item update_4096 ${UPDATE_TIMEOUT:-450} 60 python3 benchmarks/update_throughput.py ${VARIANTS:+--variants $VARIANTS}" ;;
     fast) item train_fast "${FAST_TIMEOUT:-450}" 30 $tt --num-envs ${FAST_ENVS:-4096 8192 16384} --minibatch-envs 256 $FAST ;;
     memory) item train_8192_16384 400 9 $tt --num-envs 8192 16384 --minibatch-envs 256 ;;
@@ -46,7 +49,7 @@ for it in ${@:-warm gru split base update fast envgraph modules amp env memory t
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
     tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 30 python3 -P -m pytest -m gpu --warp-device cuda -q tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
-    *) echo "unknown item: $it (warm gru split base update fast envgraph modules amp env memory tests)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update fast envgraph modules amp env memory tests)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"

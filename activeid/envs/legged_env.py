@@ -306,6 +306,8 @@ class LeggedEnv(EnvBase):
         self.rng = torch.Generator().manual_seed(seed)
         self.device_rng = torch.Generator(device=self.device).manual_seed(seed)
         if self.cfg.pool_size > 0:
+            # New pools are new tensors, which a captured pool reset would not read.
+            self._pool_writers.clear()
             for b in self.blocks:
                 b.pool = EmbodimentPool(
                     b.model,

@@ -2,17 +2,25 @@
 # 4096 envs x 128 steps per update, 16 minibatches, 10 epochs, lr 4e-4 annealed, gamma 0.99,
 # lambda 0.9, clip 0.1, grad clip 5, 2e9 steps in total.
 device: cuda
+# CUDA graphs where they were measured to pay (H100, 4096 envs; benchmarks/results/*_h100_*): each
+# PPO + identification minibatch step replayed as one graph, 69.0 -> 57.6 ms and 15.0 -> 8.2 GiB
+# peak (the graph needs the scan GRU backend, which gives the same losses as pad); and the pool
+# resets below replayed as graphs, env steps/s +18 % (go2) / +10 % (g1). A capture that fails
+# warns and runs eagerly.
+update_cudagraph: true
 env:
   num_envs: 4096
   # Resets draw from a device-resident pool of pre-sampled embodiments (no host work in the step);
   # 256 entries per robot are replaced by fresh samples every iteration.
   pool_size: 4096
   pool_refresh: 256
+  graph_resets: true
 policy:
   num_slots: 64
   core_hidden: [512, 256, 128]
   decoder_hidden: 64
 identifier:
+  recurrent_backend: scan
   num_slots: 64
   encoder_hidden: 256
   gru_hidden: 256

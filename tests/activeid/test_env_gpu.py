@@ -51,7 +51,8 @@ def test_env_cuda_matches_cpu_warp_first_steps() -> None:
 
 def test_graph_resets_match_eager_resets() -> None:
     """Pool resets replayed from CUDA graphs (graph_resets) give the eager resets' embodiments and
-    trajectories: the same entries and joint noise are drawn from the same generator."""
+    trajectories: the same entries and joint noise are drawn from the same generator, also after
+    a reseed has replaced the pools."""
     from tensordict.nn import CudaGraphModule
 
     envs = [
@@ -73,7 +74,10 @@ def test_graph_resets_match_eager_resets() -> None:
     targets, states = [], []
     for env in envs:
         td, target, state = env.reset(), [], []
-        for a in actions:
+        for i, a in enumerate(actions):
+            if i == len(actions) // 2:
+                # Reseeding rebuilds the pools: the graphs must not go on reading the old ones.
+                env.set_seed(7)
             td["action"] = a.to(env.device)
             _, td = env.step_and_maybe_reset(td)
             target.append(td["target", "joint"].cpu())
