@@ -21,7 +21,11 @@
 #   amp      issue 6: the iteration with bf16 autocast, then also with the rollout policy as a CUDA graph;
 #   envgraph issue 3: go2 and g1 at 4096 worlds, pool resets eager against CUDA-graph replays;
 #   env      issue 3: env vs physics with the embodiment pool, 4096 / 8192 / 16384 worlds per robot;
-#   tests    the GPU tests (CPU/GPU parity, graphs, masked resets).
+#   tests    the GPU tests (CPU/GPU parity, graphs, masked resets), but the triton GRU ones (its
+#            first use compiles and autotunes for longer than the item may take);
+#   savecache  warp's kernel cache into $OUT as warp_cache.tgz.NN parts (15 MiB each; what comes
+#            back is at most 64 MiB together): copy them into .warp_cache/ here and carry that
+#            folder with the last wheel call, and device_prelude.sh restores them.
 # Each item writes its table into $OUT/<item>.txt as soon as it ends and a line (exit status,
 # seconds) into $OUT/timeline.txt; an item past its limit is stopped with SIGABRT, and its file
 # ends with the Python stacks of where it was. Keep the sum of the limits under the call's limit.
@@ -48,8 +52,11 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
       item train_4096_amp_graph 70 7 $tt amp=true cudagraph_policy=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
-    tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 30 python3 -P -m pytest -m gpu --warp-device cuda -q tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
-    *) echo "unknown item: $it (warm gru split base eager update fast envgraph modules amp env memory tests)" >&2; exit 2 ;;
+    tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 30 python3 -P -m pytest -m gpu --warp-device cuda -q -k "not triton" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
+    savecache)
+      tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
+      echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
+    *) echo "unknown item: $it (warm gru split base eager update fast envgraph modules amp env memory tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"

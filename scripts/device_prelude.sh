@@ -6,6 +6,12 @@ set -u
 . /tmp/site/env.sh
 bash scripts/device_install.sh >/dev/null 2>&1
 O=${OUT:-/tmp/out}; mkdir -p "$O"
+# Warp's compiled kernels from an earlier machine (the `savecache` item of device_gpu_figures.sh,
+# kept in the git-ignored .warp_cache/ and carried with the last wheel call): a fresh machine then
+# loads the kernels instead of compiling them for ~160 s. Warp recompiles whatever does not match.
+if [ ! -d ~/.cache/warp ] && ls .warp_cache/warp_cache.tgz.* >/dev/null 2>&1; then
+  mkdir -p ~/.cache && cat .warp_cache/warp_cache.tgz.* | tar -C ~/.cache -xzf - && echo "warp cache restored"
+fi
 export PYTHONWARNINGS=ignore
 # Python dumps every thread's stack on SIGABRT: `item` stops a command that runs past its limit
 # with SIGABRT, so a cut-short log ends with where it was (compiling, autotuning, waiting...).
