@@ -91,6 +91,12 @@ class LossCfg:
     normalize_advantage: bool = True
     """Standardize the advantage per minibatch (with several processes: with the mean and std over
     the union of the processes' minibatches)."""
+    robot_groups: bool = False
+    """Stratify each minibatch by robot (every robot contributes ``1/num_minibatches`` of its envs)
+    and run the networks over each robot's rows on its own joints instead of all rows padded to
+    the largest robot's: the same losses and gradients (up to float rounding) for less per-joint
+    work (four robots of 12, 12, 29 and 23 joints: 76 joint slots for 116). The minibatches then
+    are stratified draws instead of uniform ones. No effect with one robot."""
 
 
 @dataclass

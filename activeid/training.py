@@ -207,6 +207,33 @@ def select_rows(batch: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
     return join_repeated(split_repeated(batch)[index])
 
 
+def robot_minibatches(
+    perm: torch.Tensor, robots: Sequence[tuple[slice, int]], groups: int
+) -> list[tuple[torch.Tensor, tuple[tuple[int, int], ...]]]:
+    """``groups`` minibatches of env rows, stratified by robot and sorted by it.
+
+    Each robot's rows, in the order ``perm`` visits them, are split into ``groups`` near-equal
+    parts; minibatch ``k`` is the ``k``-th part of every robot, robot after robot. Returns, per
+    minibatch, its row index and its layout for :func:`activeid.modules.batching.joint_groups`
+    (``(rows, joints)`` per robot that has rows in it).
+
+    Args:
+        perm: ``(N,)`` permutation of the env rows.
+        robots: Per robot, its rows (a slice of ``0..N``) and its joint count.
+        groups: Minibatches per epoch.
+    """
+    parts = []
+    for rows, joints in robots:
+        mine = perm[(perm >= rows.start) & (perm < rows.stop)]
+        parts.append([(p, joints) for p in torch.tensor_split(mine, groups)])
+    out = []
+    for k in range(groups):
+        blocks = [parts[r][k] for r in range(len(robots)) if parts[r][k][0].numel() > 0]
+        index = torch.cat([p for p, _ in blocks])
+        out.append((index, tuple((p.numel(), j) for p, j in blocks)))
+    return out
+
+
 def _empty_rollout(step: TensorDictBase, steps: int) -> TensorDictBase:
     """An uninitialized ``(N, steps)`` tensordict with the entries of one ``(N,)`` step."""
     n = step.batch_size[0]
@@ -315,8 +342,11 @@ class ActiveIdTrainer:
             # The step reads the minibatch split (split_repeated): a graph copies its inputs
             # into static buffers, which would turn the time-repeated views into full copies.
             self._graph_step = CudaGraphModule(
-                lambda packed: self._minibatch_losses(join_repeated(packed)), warmup=3
+                lambda packed: self._minibatch_losses(join_repeated(packed), self._graph_layout),
+                warmup=3,
             )
+        #: The joint layout the graph step is (to be) captured with; False until the first step.
+        self._graph_layout: tuple[tuple[int, int], ...] | None | bool = False
         n, t = cfg.env.num_envs, cfg.collector.rollout_steps
         self.frames_per_iteration = n * t  # over all ranks: env.num_envs is the total
         self.total_iterations = max(1, cfg.collector.total_frames // self.frames_per_iteration)
@@ -466,8 +496,8 @@ class ActiveIdTrainer:
                 perm = torch.randperm(n, device=self.device)
             else:
                 perm = perms[epoch].to(self.device)
-            for idx in perm.chunk(groups):
-                losses = self.minibatch_step(select_rows(batch, idx))
+            for idx, layout in self.minibatch_indices(perm, groups):
+                losses = self.minibatch_step(select_rows(batch, idx), layout)
                 for k, v in losses.items():
                     sums[k] = sums.get(k, 0.0) + v
                 count += 1
@@ -490,24 +520,53 @@ class ActiveIdTrainer:
             else:
                 group["lr"] = lr
 
-    def minibatch_step(self, sub: TensorDictBase) -> dict[str, torch.Tensor]:
+    def minibatch_indices(
+        self, perm: torch.Tensor, groups: int
+    ) -> list[tuple[torch.Tensor, tuple[tuple[int, int], ...] | None]]:
+        """One epoch's minibatches from the permutation ``perm`` of the env rows: their row index
+        and joint layout (:meth:`minibatch_step`). Chunks of ``perm`` (layout None) or, with
+        ``loss.robot_groups`` and robots of different joint counts, :func:`robot_minibatches`."""
+        robots = [(b.rows, b.model.num_joints) for b in self.base_env.blocks]
+        if not self.cfg.loss.robot_groups or len({j for _, j in robots}) < 2:
+            return [(idx, None) for idx in perm.chunk(groups)]
+        return list(robot_minibatches(perm, robots, groups))
+
+    def minibatch_step(
+        self, sub: TensorDictBase, layout: tuple[tuple[int, int], ...] | None = None
+    ) -> dict[str, torch.Tensor]:
         """One gradient step on a minibatch of whole env sequences ``(n, T)`` (holding the
         :meth:`update_keys` entries, advantages included); returns its detached 0-d loss
-        diagnostics, left on the device. With ``update_cudagraph`` the step is a CUDA-graph
-        replay (after three eager warm-up steps); a failed capture falls back to eager steps with
-        a warning."""
-        if self._graph_step is not None:
-            try:
-                return dict(self._graph_step(split_repeated(sub)).items())
-            except (RuntimeError, ValueError) as err:  # capture failed, or a minibatch's shape
-                warnings.warn(
-                    f"CUDA-graph capture of the update step failed ({err}); running it eagerly",
-                    stacklevel=2,
-                )
-                self._graph_step = None
-        return dict(self._minibatch_losses(sub).items())
+        diagnostics, left on the device.
 
-    def _minibatch_losses(self, sub: TensorDictBase) -> TensorDictBase:
+        ``layout`` (from :meth:`minibatch_indices`): the minibatch's rows are sorted by robot,
+        ``(rows, joints)`` per robot, and the networks run each robot's rows on its own joints
+        (:func:`activeid.modules.batching.joint_groups`); the losses are those of the padded
+        minibatch. With ``update_cudagraph`` the step is a CUDA-graph replay (after three eager
+        warm-up steps) of the first layout it met; a step of another shape or layout runs eagerly,
+        and a failed capture falls back to eager steps with a warning."""
+        if self._graph_step is not None:
+            if self._graph_layout is False:
+                self._graph_layout = layout
+            if layout == self._graph_layout:
+                try:
+                    return dict(self._graph_step(split_repeated(sub)).items())
+                except (RuntimeError, ValueError) as err:  # capture failed, or another shape
+                    warnings.warn(
+                        f"CUDA-graph capture of the update step failed ({err}); running it eagerly",
+                        stacklevel=2,
+                    )
+                    self._graph_step = None
+        return dict(self._minibatch_losses(sub, layout).items())
+
+    def _minibatch_losses(
+        self, sub: TensorDictBase, layout: tuple[tuple[int, int], ...] | None = None
+    ) -> TensorDictBase:
+        from activeid.modules.batching import joint_groups
+
+        with joint_groups(layout):
+            return self._grouped_minibatch_losses(sub)
+
+    def _grouped_minibatch_losses(self, sub: TensorDictBase) -> TensorDictBase:
         cfg = self.cfg
         losses = self.id_loss(sub)
         total = cfg.loss.identification_coef * losses["loss_identification"]

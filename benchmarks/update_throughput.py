@@ -37,7 +37,8 @@ import torch
 from timing import RECIPE_CONFIG, card_name, print_profile, sync
 
 from activeid.config import load_cfg
-from activeid.training import ActiveIdTrainer, make_env_from_cfg, select_rows
+from activeid.modules.batching import joint_groups
+from activeid.training import ActiveIdTrainer, make_env_from_cfg, robot_minibatches, select_rows
 
 #: Variants name every option they rely on, so that they mean the same whatever the recipe's
 #: defaults (``backend=warp`` itself turns on the graph step with the scan GRU).
@@ -46,6 +47,8 @@ GRAPH = "update_cudagraph=true identifier.recurrent_backend=scan"
 DEFAULT_VARIANTS = (
     EAGER,
     GRAPH,
+    f"{GRAPH} loss.robot_groups=true",
+    f"{EAGER} loss.robot_groups=true",
     f"{GRAPH} compile=true",
     f"{EAGER} compile=true",
     f"{GRAPH} amp=true",
@@ -57,14 +60,16 @@ DEFAULT_VARIANTS = (
 )
 
 
-def _minibatches(batch, groups: int, count: int, seed: int) -> list:
-    """``count`` minibatches of whole env sequences, as the update cuts them (chunks of a
-    permutation of the env rows; further epochs' permutations when ``count`` exceeds one epoch)."""
+def _minibatches(batch, robots, groups: int, count: int, seed: int) -> list:
+    """``count`` (minibatch, joint layout) pairs of whole env sequences, cut as the update with
+    ``loss.robot_groups`` cuts them (:func:`robot_minibatches` of a permutation of the env rows;
+    further epochs' permutations when ``count`` exceeds one epoch). Every variant steps on these,
+    so that all compute on the same data; only ``robot_groups`` variants use the layouts."""
     gen = torch.Generator().manual_seed(seed)
     out = []
     while len(out) < count:
         perm = torch.randperm(batch.shape[0], generator=gen).to(batch.device)
-        out += [select_rows(batch, idx) for idx in perm.chunk(groups)]
+        out += [(select_rows(batch, i), lay) for i, lay in robot_minibatches(perm, robots, groups)]
     return out[:count]
 
 
@@ -82,27 +87,28 @@ def time_variant(
     there), so that a run cut short shows which step took the time."""
     trainer = ActiveIdTrainer(load_cfg(RECIPE_CONFIG, cfg_args), env=env)
     dev = trainer.device
+    grouped = trainer.cfg.loss.robot_groups
     warm_s = []
-    for sub in minibatches[:warmup]:
+    for sub, layout in minibatches[:warmup]:
         t0 = time.perf_counter()
-        trainer.minibatch_step(_fresh(sub))
+        trainer.minibatch_step(_fresh(sub), layout if grouped else None)
         sync(dev)
         warm_s.append(time.perf_counter() - t0)
         print(f"    warm-up step {len(warm_s)}: {warm_s[-1]:.2f} s", flush=True)
-    timed = [_fresh(sub) for sub in minibatches[warmup:]]
+    timed = [(_fresh(sub), layout if grouped else None) for sub, layout in minibatches[warmup:]]
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
     losses = []
     t0 = time.perf_counter()
-    for sub in timed:
-        losses.append(trainer.minibatch_step(sub)["loss_identification"])
+    for sub, layout in timed:
+        losses.append(trainer.minibatch_step(sub, layout)["loss_identification"])
     host = time.perf_counter() - t0
     sync(dev)
     wall = time.perf_counter() - t0
     if profile:
         profiled = timed[: min(4, len(timed))]
         print_profile(
-            lambda: [trainer.minibatch_step(sub) for sub in profiled],
+            lambda: [trainer.minibatch_step(sub, layout) for sub, layout in profiled],
             dev,
             "minibatch steps",
             calls=len(profiled),
@@ -120,10 +126,15 @@ def time_variant(
     }
 
 
-def count_costs(trainer: ActiveIdTrainer, sub) -> dict[str, float]:
+def count_costs(trainer: ActiveIdTrainer, sub, layout=None) -> dict[str, float]:
     """Matrix-product FLOP (``torch.profiler`` ``with_flops``) of the identification loss and of
     the PPO loss, forward + backward, and the bytes autograd saves for backward, on minibatch
-    ``sub``."""
+    ``sub`` (with the networks run by robot on their own joints when ``layout`` is given)."""
+    with joint_groups(layout):
+        return _count_costs(trainer, sub)
+
+
+def _count_costs(trainer: ActiveIdTrainer, sub) -> dict[str, float]:
     from torch.autograd.graph import saved_tensors_hooks
     from torch.profiler import ProfilerActivity, profile
 
@@ -193,21 +204,26 @@ def main(argv: Sequence[str] | None = None) -> None:
     collector.reward(batch)
     batch = collector.update_batch(batch)
     groups = min(cfg.loss.num_minibatches, batch.shape[0])
-    minibatches = _minibatches(batch, groups, args.warmup + args.steps, cfg.seed)
+    robots = [(b.rows, b.model.num_joints) for b in env.blocks]
+    minibatches = _minibatches(batch, robots, groups, args.warmup + args.steps, cfg.seed)
+    first, layout = minibatches[0]
     print(
-        f"minibatch: {minibatches[0].shape[0]} env sequences x {batch.shape[1]} steps; "
-        f"{cfg.loss.ppo_epochs} epochs x {groups} minibatches per update"
+        f"minibatch: {first.shape[0]} env sequences x {batch.shape[1]} steps "
+        f"((envs, joints) per robot: {layout}); {cfg.loss.ppo_epochs} epochs x {groups} "
+        "minibatches per update"
     )
     if args.count:
-        c = count_costs(collector, minibatches[0])
-        n = minibatches[0].numel()
-        print(
-            f"per sample, forward + backward: identifier {c['identifier_flop'] / n / 1e6:.2f} "
-            f"MFLOP, policy + critic {c['ppo_flop'] / n / 1e6:.2f} MFLOP (matrix products); "
-            f"saved for backward {c['saved_bytes'] / n / 1e3:.1f} KB. Per minibatch of {n} "
-            f"samples: {(c['identifier_flop'] + c['ppo_flop']) / 1e9:.1f} GFLOP, "
-            f"{c['saved_bytes'] / 1e9:.2f} GB saved"
-        )
+        n = first.numel()
+        for name, lay in (("padded", None), ("by robot (loss.robot_groups)", layout)):
+            c = count_costs(collector, first, lay)
+            print(
+                f"{name}, per sample, forward + backward: identifier "
+                f"{c['identifier_flop'] / n / 1e6:.2f} MFLOP, policy + critic "
+                f"{c['ppo_flop'] / n / 1e6:.2f} MFLOP (matrix products); saved for backward "
+                f"{c['saved_bytes'] / n / 1e3:.1f} KB. Per minibatch of {n} samples: "
+                f"{(c['identifier_flop'] + c['ppo_flop']) / 1e9:.1f} GFLOP, "
+                f"{c['saved_bytes'] / 1e9:.2f} GB saved"
+            )
     del collector
     rows = []
     for variant in args.variants:

@@ -44,6 +44,7 @@ from activeid.descriptions import (
     JOINT_NORMALIZER,
 )
 
+from .batching import run_joint_groups
 from .urma import JointDecoder, JointEncoder, KeySet, mlp
 
 __all__ = [
@@ -130,6 +131,10 @@ class _Encoder(nn.Module):
         general_state: torch.Tensor,
         general_description: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        args = (joint_description, joint_state, joint_mask, general_state, general_description)
+        grouped = run_joint_groups(self.forward, joint_mask, args, (0, 1, 2), (None, 0.0))
+        if grouped is not None:
+            return grouped
         pooled, _, latent = self.joints(joint_description, joint_state, joint_mask)
         x = self.embed(torch.cat([pooled, general_state, general_description], -1))
         return self.embed_norm(x), latent
@@ -169,6 +174,10 @@ class _Heads(nn.Module):
         joint_latent: torch.Tensor,
         general_description: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        args = (core, joint_description, joint_mask, joint_latent, general_description)
+        grouped = run_joint_groups(self.forward, joint_mask, args, (1, 2, 3), (0.0, None))
+        if grouped is not None:
+            return grouped
         core = self.core_norm(core)
         pred_joint, _ = self.joint(core, joint_description, joint_mask, joint_latent)
         pred_general = self.general(core)

@@ -54,6 +54,8 @@ from torchrl.modules import ProbabilisticActor, ValueOperator
 from activeid import keys as K
 from activeid.descriptions import GENERAL_DESCRIPTION_DIM, JOINT_DESCRIPTION_DIM
 
+from .batching import run_joint_groups
+
 __all__ = [
     "JointDecoder",
     "JointEncoder",
@@ -383,6 +385,10 @@ class URMA(nn.Module):
             ``loc`` ``(..., J)`` (0 at padded joints) and ``scale`` ``(..., J)`` (1 at padded
             joints).
         """
+        args = (joint_description, joint_state, joint_mask, general_state, general_description)
+        grouped = run_joint_groups(self.forward, joint_mask, args, (0, 1, 2), (0.0, 1.0))
+        if grouped is not None:
+            return grouped
         pooled, _, latent = self.encoder(joint_description, joint_state, joint_mask)
         core = self.core(torch.cat([pooled, general_state, general_description], -1))
         loc, desc_latent = self.decoder(core, joint_description, joint_mask, latent)
@@ -469,6 +475,18 @@ class URMACritic(nn.Module):
         Returns:
             ``(..., 1)`` value.
         """
+        args = (
+            joint_description,
+            joint_state,
+            joint_mask,
+            general_state,
+            general_description,
+            true_joint_description,
+            true_general_description,
+        )
+        grouped = run_joint_groups(self.forward, joint_mask, args, (0, 1, 2, 5), (None,))
+        if grouped is not None:
+            return grouped
         if self.privileged:
             if true_joint_description is None or true_general_description is None:
                 raise ValueError("A privileged URMACritic needs the true descriptions.")

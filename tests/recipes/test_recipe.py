@@ -14,7 +14,13 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from activeid import keys
 from activeid.checkpoint import load_checkpoint, save_checkpoint
 from activeid.config import ConfigError, load_cfg
-from activeid.training import ActiveIdTrainer, join_repeated, select_rows, split_repeated
+from activeid.training import (
+    ActiveIdTrainer,
+    join_repeated,
+    robot_minibatches,
+    select_rows,
+    split_repeated,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 RECIPE = ROOT / "recipes" / "ppo_active_id.py"
@@ -349,3 +355,45 @@ def test_update_diagnostics_are_over_the_whole_minibatch():
     out = trainer.minibatch_step(select_rows(batch, index))
     torch.testing.assert_close(out["explained_variance"], flat["explained_variance"].squeeze())
     assert out["explained_variance"].shape == ()
+
+
+def test_robot_minibatches_stratify_and_sort_by_robot():
+    """Every row once per epoch; each minibatch holds a near-equal share of every robot's rows,
+    robot after robot, in the permutation's order, and its layout says so."""
+    robots = [(slice(0, 5), 12), (slice(5, 9), 29), (slice(9, 16), 23)]
+    perm = torch.randperm(16, generator=torch.Generator().manual_seed(3))
+    batches = robot_minibatches(perm, robots, 3)
+    assert sorted(torch.cat([i for i, _ in batches]).tolist()) == list(range(16))
+    order = {row: k for k, row in enumerate(perm.tolist())}
+    for index, layout in batches:
+        start = 0
+        for (rows, joints), (sl, j) in zip(layout, robots, strict=True):
+            block = index[start : start + rows].tolist()
+            assert joints == j and all(sl.start <= r < sl.stop for r in block)
+            assert block == sorted(block, key=order.get)
+            start += rows
+        assert start == len(index)
+    counts = [[rows for rows, _ in layout] for _, layout in batches]
+    assert counts == [[2, 2, 3], [2, 1, 2], [1, 1, 2]]
+
+
+def test_robot_groups_step_equals_the_padded_step():
+    """With loss.robot_groups the networks run each robot's rows on its own joints: the same
+    losses and the same parameters after the step as on the padded minibatch."""
+    args = [*TINY, "env.num_envs=4", "logger.backend=''"]
+    plain = ActiveIdTrainer(load_cfg(CONFIG, args))
+    grouped = ActiveIdTrainer(load_cfg(CONFIG, [*args, "loss.robot_groups=true"]))
+    batch = plain.collect(8)
+    plain.reward(batch)
+    batch = plain.update_batch(batch)
+    (index, layout), _ = grouped.minibatch_indices(torch.tensor([3, 0, 2, 1]), 2)
+    assert layout == ((1, 12), (1, 23)) and index.tolist() == [0, 3]
+    assert plain.minibatch_indices(torch.tensor([3, 0, 2, 1]), 2)[0][1] is None
+    before = [p.detach().clone() for p in plain.params]
+    ref = plain.minibatch_step(select_rows(batch, index))
+    out = grouped.minibatch_step(select_rows(batch, index), layout)
+    for key in ("loss_identification", "loss_objective", "loss_critic", "explained_variance"):
+        torch.testing.assert_close(out[key], ref[key], rtol=1e-5, atol=1e-6)
+    for a, b in zip(plain.params, grouped.params, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+    assert any(not torch.equal(a, b) for a, b in zip(before, plain.params, strict=True))

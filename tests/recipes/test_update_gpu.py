@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from activeid.config import load_cfg
-from activeid.training import ActiveIdTrainer, select_rows
+from activeid.training import ActiveIdTrainer, robot_minibatches, select_rows
 
 pytestmark = [
     pytest.mark.gpu,
@@ -73,6 +73,29 @@ def test_graph_update_steps_match_eager_steps_and_read_the_lr(gru: str) -> None:
     graph.minibatch_step(_rows(batch, 0, 4))
     for p, q in zip(graph.params, before, strict=True):
         assert torch.equal(p, q)
+
+
+def test_graph_step_by_robot_groups_matches_the_padded_eager_step() -> None:
+    """The captured step with loss.robot_groups (each robot's rows on its own joints, static
+    slices in the graph) gives the padded eager step's losses and parameters."""
+    eager = _trainer("identifier.recurrent_backend=scan")
+    graph = _trainer(
+        "identifier.recurrent_backend=scan", "update_cudagraph=true", "loss.robot_groups=true"
+    )
+    batch = _update_batch(eager)
+    robots = [(b.rows, b.model.num_joints) for b in eager.base_env.blocks]
+    cuts = robot_minibatches(torch.arange(8, device=batch.device), robots, 2) * 3
+    assert all(layout == cuts[0][1] for _, layout in cuts) and len(cuts[0][1]) == 4
+    loss_eager = torch.stack(
+        [eager.minibatch_step(select_rows(batch, i))["loss_identification"] for i, _ in cuts]
+    )
+    loss_graph = torch.stack(
+        [graph.minibatch_step(select_rows(batch, i), lay)["loss_identification"] for i, lay in cuts]
+    )
+    assert graph._graph_step is not None, "the capture failed and the step fell back to eager"
+    torch.testing.assert_close(loss_graph, loss_eager, rtol=1e-4, atol=1e-6)
+    for a, b in zip(eager.params, graph.params, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
 
 
 def test_triton_gru_backend_matches_cudnn_pad_backend() -> None:
