@@ -1,5 +1,6 @@
-"""GPU checks of the update step (on the device: ``pytest -m gpu``; skipped without CUDA): the
-CUDA-graph minibatch step against the eager one, and TorchRL's triton GRU backend against cuDNN."""
+"""GPU checks of the trainer's CUDA graphs (on the device: ``pytest -m gpu``; skipped without CUDA):
+the captured minibatch step against the eager one, the captured rollout policy against the eager
+policy, and TorchRL's triton GRU backend against cuDNN."""
 
 from __future__ import annotations
 
@@ -96,6 +97,32 @@ def test_graph_step_by_robot_groups_matches_the_padded_eager_step() -> None:
     torch.testing.assert_close(loss_graph, loss_eager, rtol=1e-4, atol=1e-6)
     for a, b in zip(eager.params, graph.params, strict=True):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+
+
+def test_graph_rollout_policy_matches_the_eager_policy() -> None:
+    """cudagraph_policy: every replay of the captured rollout policy (identifier step + URMA actor)
+    gives the eager policy's distribution and GRU state on the same input, and its sampled
+    actions have the log-probabilities that distribution gives them."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    trainer = _trainer("cudagraph_policy=true")
+    assert trainer.rollout_policy is not trainer.policy
+    td = trainer.carry
+    with set_exploration_type(ExplorationType.RANDOM):
+        for _ in range(6):  # three eager warm-up calls, the capture, replays
+            graphed = trainer._run_rollout_policy(td.clone())
+            eager = trainer.policy(td.clone())
+            for key in ("loc", "scale", ("next", "identifier", "hidden")):
+                torch.testing.assert_close(graphed.get(key), eager.get(key), rtol=1e-5, atol=1e-6)
+            dist = trainer.actor.get_dist(graphed)
+            torch.testing.assert_close(
+                dist.log_prob(graphed.get("action")),
+                graphed.get("action_log_prob"),
+                rtol=1e-5,
+                atol=1e-5,
+            )
+            td = trainer.env.step_and_maybe_reset(eager)[1]
+    assert trainer.rollout_policy is not trainer.policy, "the capture failed: eager fallback"
 
 
 def test_triton_gru_backend_matches_cudnn_pad_backend() -> None:
