@@ -215,7 +215,8 @@ def robot_minibatches(
     Each robot's rows, in the order ``perm`` visits them, are split into ``groups`` near-equal
     parts; minibatch ``k`` is the ``k``-th part of every robot, robot after robot. Returns, per
     minibatch, its row index and its layout for :func:`activeid.modules.batching.joint_groups`
-    (``(rows, joints)`` per robot that has rows in it).
+    (``(rows, joints)`` per robot that has rows in it). With fewer rows per robot than
+    ``groups``, the minibatches that would be empty are left out.
 
     Args:
         perm: ``(N,)`` permutation of the env rows.
@@ -229,6 +230,8 @@ def robot_minibatches(
     out = []
     for k in range(groups):
         blocks = [parts[r][k] for r in range(len(robots)) if parts[r][k][0].numel() > 0]
+        if not blocks:
+            continue
         index = torch.cat([p for p, _ in blocks])
         out.append((index, tuple((p.numel(), j) for p, j in blocks)))
     return out

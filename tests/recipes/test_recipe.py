@@ -375,6 +375,11 @@ def test_robot_minibatches_stratify_and_sort_by_robot():
         assert start == len(index)
     counts = [[rows for rows, _ in layout] for _, layout in batches]
     assert counts == [[2, 2, 3], [2, 1, 2], [1, 1, 2]]
+    # More minibatches than some robot has rows: those get none; empty minibatches are left out.
+    batches = robot_minibatches(perm, robots, 6)
+    assert [len(i) for i, _ in batches] == [4, 3, 3, 3, 2, 1]
+    assert sorted(torch.cat([i for i, _ in batches]).tolist()) == list(range(16))
+    assert len(robot_minibatches(perm, [(slice(0, 2), 12), (slice(2, 3), 29)], 4)) == 2
 
 
 def test_robot_groups_step_equals_the_padded_step():
