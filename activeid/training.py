@@ -30,7 +30,7 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -44,6 +44,9 @@ from torchrl.objectives.value import GAE
 from activeid import distributed, keys
 from activeid.envs.legged_env import EnvCfg, LeggedEnv
 from activeid.randomization import RandomizationCfg
+
+if TYPE_CHECKING:
+    from activeid.modules.batching import JointLayout
 
 #: Samples per network call when a whole rollout is scored at once (r_id, values for GAE). The
 #: per-joint activations are ~15 KB a sample at paper network sizes (one (samples, 29 joints, 128)
@@ -209,7 +212,7 @@ def select_rows(batch: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
 
 def robot_minibatches(
     perm: torch.Tensor, robots: Sequence[tuple[slice, int]], groups: int
-) -> list[tuple[torch.Tensor, tuple[tuple[int, int], ...]]]:
+) -> list[tuple[torch.Tensor, JointLayout]]:
     """``groups`` minibatches of env rows, stratified by robot and sorted by it.
 
     Each robot's rows, in the order ``perm`` visits them, are split into ``groups`` near-equal
@@ -349,7 +352,7 @@ class ActiveIdTrainer:
                 warmup=3,
             )
         #: The joint layout the graph step is (to be) captured with; False until the first step.
-        self._graph_layout: tuple[tuple[int, int], ...] | None | bool = False
+        self._graph_layout: JointLayout | None | bool = False
         n, t = cfg.env.num_envs, cfg.collector.rollout_steps
         self.frames_per_iteration = n * t  # over all ranks: env.num_envs is the total
         self.total_iterations = max(1, cfg.collector.total_frames // self.frames_per_iteration)
@@ -525,7 +528,7 @@ class ActiveIdTrainer:
 
     def minibatch_indices(
         self, perm: torch.Tensor, groups: int
-    ) -> list[tuple[torch.Tensor, tuple[tuple[int, int], ...] | None]]:
+    ) -> list[tuple[torch.Tensor, JointLayout | None]]:
         """One epoch's minibatches from the permutation ``perm`` of the env rows: their row index
         and joint layout (:meth:`minibatch_step`). Chunks of ``perm`` (layout None) or, with
         ``loss.robot_groups`` and robots of different joint counts, :func:`robot_minibatches`."""
@@ -535,7 +538,7 @@ class ActiveIdTrainer:
         return list(robot_minibatches(perm, robots, groups))
 
     def minibatch_step(
-        self, sub: TensorDictBase, layout: tuple[tuple[int, int], ...] | None = None
+        self, sub: TensorDictBase, layout: JointLayout | None = None
     ) -> dict[str, torch.Tensor]:
         """One gradient step on a minibatch of whole env sequences ``(n, T)`` (holding the
         :meth:`update_keys` entries, advantages included); returns its detached 0-d loss
@@ -562,7 +565,7 @@ class ActiveIdTrainer:
         return dict(self._minibatch_losses(sub, layout).items())
 
     def _minibatch_losses(
-        self, sub: TensorDictBase, layout: tuple[tuple[int, int], ...] | None = None
+        self, sub: TensorDictBase, layout: JointLayout | None = None
     ) -> TensorDictBase:
         from activeid.modules.batching import joint_groups
 
