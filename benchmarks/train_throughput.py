@@ -7,7 +7,9 @@ one iteration into physics (``LeggedEnv.step_physics``: every robot's decimated 
 identifier inference, r_id, GAE and the PPO/identifier update (synchronized timers), and the
 physics-only steps/s of the same randomized models (``step_physics`` alone with the same
 decimation, graph replay on CUDA). Prints a
-markdown table, the card's name, peak memory, and one line per configuration:
+markdown table, the card's name, peak memory, the memory held after each timed iteration (on CUDA;
+"growth" is the last minus the first, which a long ``--iterations`` run should keep at ~0), and
+one line per configuration:
 
     summary: card=<gpu name without spaces> envs=<N> \
 end_to_end_steps_per_s=<x> env_over_physics=<ratio>
@@ -86,10 +88,19 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     sync(dev)
     _phase(f"envs={cfg.env.num_envs}: warm-up iteration", t)
     t = time.perf_counter()
+    allocated = []  # GiB held by tensors after each timed iteration (CUDA): growth = a leak
     for _ in range(iterations):
         trainer.iteration_step()
+        if dev.type == "cuda":
+            allocated.append(torch.cuda.memory_allocated(dev) / 2**30)
     sync(dev)
     wall = time.perf_counter() - t
+    if allocated:
+        print(
+            f"  envs={cfg.env.num_envs}: GiB allocated after each timed iteration: "
+            + " ".join(f"{a:.2f}" for a in allocated),
+            flush=True,
+        )
     _phase(f"envs={cfg.env.num_envs}: {iterations} timed iteration(s)", t)
     frames = trainer.frames_per_iteration * iterations
 
@@ -116,6 +127,7 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
         mem = {
             "torch_peak_gib": torch.cuda.max_memory_allocated(dev) / 2**30,
             "device_used_gib": (total - free) / 2**30,
+            "growth_gib": allocated[-1] - allocated[0] if allocated else float("nan"),
         }
     return {
         "envs": cfg.env.num_envs,
@@ -189,9 +201,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(
         "\n| envs | end-to-end steps/s | env steps/s (collect) | physics-only steps/s "
         "| env/physics | physics s | glue s | inference s | r_id s | GAE s "
-        "| update s (incl. GAE) | torch peak GiB | device used GiB |"
+        "| update s (incl. GAE) | torch peak GiB | device used GiB | growth GiB |"
     )
-    print("|" + " ---: |" * 13)
+    print("|" + " ---: |" * 14)
     for r in rows:
         print(
             f"| {r['envs']} | {r['end_to_end']:,.0f} | {r['env_sps']:,.0f} "
@@ -200,7 +212,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             f"{r['t_inference']:.2f} | {r['t_reward']:.2f} | {r['t_gae']:.2f} "
             f"| {r['t_update']:.2f} | "
             f"{r.get('torch_peak_gib', float('nan')):.1f} "
-            f"| {r.get('device_used_gib', float('nan')):.1f} |"
+            f"| {r.get('device_used_gib', float('nan')):.1f} "
+            f"| {r.get('growth_gib', float('nan')):.2f} |"
         )
     print()
     card_id = "".join(card.split())

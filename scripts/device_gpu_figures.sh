@@ -17,6 +17,8 @@
 #            policy, at $FAST_ENVS envs (default 4096 8192 16384; minibatches of 256 envs), with
 #            the split and peak memory;
 #   memory   issue 6: the split and peak memory at 8192 and 16384 envs (minibatches of 256 envs);
+#   growth   issue 6: 15 timed iterations at 4096 envs, the memory held after each (no growth over
+#            a long run);
 #   modules  issue 4: the modules with and without torch.compile;
 #   amp      issue 6: the iteration with bf16 autocast, then also with the rollout policy as a CUDA graph;
 #   envgraph issue 3: go2 and g1 at 4096 worlds, pool resets eager against CUDA-graph replays;
@@ -46,6 +48,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     update) eval "item update_4096 ${UPDATE_TIMEOUT:-450} 60 python3 benchmarks/update_throughput.py ${VARIANTS:+--variants $VARIANTS}" ;;
     fast) item train_fast "${FAST_TIMEOUT:-450}" 30 $tt --num-envs ${FAST_ENVS:-4096 8192 16384} --minibatch-envs 256 $FAST ;;
     memory) item train_8192_16384 400 9 $tt --num-envs 8192 16384 --minibatch-envs 256 ;;
+    growth) item train_growth 260 9 python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 15 ;;
     modules) item modules_compile 70 14 python3 benchmarks/modules_throughput.py --device cuda --num-envs 4096 --iters 5 --compile ;;
     amp)
       item train_4096_amp 70 7 $tt amp=true
@@ -56,7 +59,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
       echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
-    *) echo "unknown item: $it (warm gru split base eager update fast envgraph modules amp env memory tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update fast envgraph modules amp env memory growth tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"
