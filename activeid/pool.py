@@ -24,6 +24,7 @@ import mujoco
 import numpy as np
 import torch
 
+from activeid.backends.mujoco_cpu import run_in_chunks
 from activeid.descriptions import GENERAL_NORMALIZER, JOINT_NORMALIZER, describe
 from activeid.ground_truth import GroundTruth
 from activeid.randomization import (
@@ -75,17 +76,23 @@ def embodiment_entries(
     :func:`embodiment_targets` plus the model fields (with derived constants) under
     ``field.<mujoco name>`` ``(N, *shape)``, float64 on the CPU."""
     fields = sample.model_fields(robot)
-    m = scratch if scratch is not None else copy.copy(robot.mjmodel)
-    d = mujoco.MjData(m)
     n = sample.batch_size[0]
-    derived = {name: np.empty((n, *getattr(m, name).shape)) for name in DERIVED_FIELDS}
+    first = scratch if scratch is not None else copy.copy(robot.mjmodel)
+    derived = {name: np.empty((n, *getattr(first, name).shape)) for name in DERIVED_FIELDS}
     batch = {name: v.numpy() for name, v in fields.items()}
-    views = {name: getattr(m, name) for name in batch}
-    for i in range(n):
-        write_model_fields(views, {k: v[i] for k, v in batch.items()})
-        mujoco.mj_setConst(m, d)
-        for name in DERIVED_FIELDS:
-            derived[name][i] = getattr(m, name)
+
+    def fill(rows: range, k: int) -> None:
+        # One scratch model per thread: write a sample, derive its constants, read them out.
+        m = first if k == 0 else copy.copy(robot.mjmodel)
+        d = mujoco.MjData(m)
+        views = {name: getattr(m, name) for name in batch}
+        for i in rows:
+            write_model_fields(views, {key: v[i] for key, v in batch.items()})
+            mujoco.mj_setConst(m, d)
+            for name in DERIVED_FIELDS:
+                derived[name][i] = getattr(m, name)
+
+    run_in_chunks(fill, n)
     out = {f"field.{k}": v for k, v in fields.items()}
     out.update({f"field.{k}": torch.from_numpy(v) for k, v in derived.items()})
     out.update(embodiment_targets(robot, sample, truth))

@@ -6,7 +6,8 @@ Stages (each timed over a batch of ``--num`` embodiments and reported per embodi
 * ``model_fields``: :meth:`EmbodimentSample.model_fields` (torch, batched);
 * ``apply`` = ``write`` + ``set_const``: the CPU backend's ``write_fields`` (one torch -> numpy
   conversion per batch, then :func:`write_model_fields` into each env's own ``MjModel``), then
-  ``mj_setConst`` (a Python loop over envs);
+  ``mj_setConst`` (over the envs in one thread per core: :func:`run_in_chunks`; MuJoCo releases
+  the GIL);
 * ``ground_truth``: :meth:`GroundTruth.compute` (Pinocchio, a loop over embodiments);
 * ``describe``: :func:`activeid.descriptions.describe` (torch, batched).
 
@@ -33,7 +34,7 @@ from typing import Any
 import mujoco
 import torch
 
-from activeid.backends.mujoco_cpu import MujocoCpuBackend
+from activeid.backends.mujoco_cpu import MujocoCpuBackend, run_in_chunks
 from activeid.descriptions import describe
 from activeid.ground_truth import GroundTruth
 from activeid.randomization import EmbodimentSampler
@@ -56,8 +57,13 @@ def _write(backend: MujocoCpuBackend, fields: dict[str, torch.Tensor]) -> None:
 
 
 def _set_const(models: list[mujoco.MjModel], datas: list[mujoco.MjData]) -> None:
-    for m, d in zip(models, datas, strict=True):
-        mujoco.mj_setConst(m, d)
+    """``mj_setConst`` of every env, threaded as the backend's ``write_fields`` runs it."""
+
+    def rows(chunk: range, _: int) -> None:
+        for i in chunk:
+            mujoco.mj_setConst(models[i], datas[i])
+
+    run_in_chunks(rows, len(models))
 
 
 def bench_robot(

@@ -142,3 +142,52 @@ def test_failed_reset_capture_falls_back_to_the_eager_reset() -> None:
     for name in ("true_joint_phys", "q_nominal", "spawn_height"):
         assert torch.equal(getattr(tried, name), getattr(plain, name))
     assert np.array_equal(block.backend.qpos.numpy(), plain.blocks[0].backend.qpos.numpy())
+
+
+def test_entries_computed_in_threads_equal_one_thread(monkeypatch) -> None:
+    """Pool entries (mj_setConst per embodiment, in per-thread scratch models) and the CPU
+    backend's recomputed constants do not depend on how many threads computed them."""
+    from activeid.backends import mujoco_cpu
+    from activeid.backends.mujoco_cpu import MujocoCpuBackend
+    from activeid.ground_truth import GroundTruth
+    from activeid.pool import embodiment_entries
+    from activeid.randomization import EmbodimentSampler
+    from activeid.robots import get_robot
+    from activeid.robots.model import load_robot_model
+
+    robot = load_robot_model(get_robot("go2"))
+    sample = EmbodimentSampler(robot).sample(24, torch.Generator().manual_seed(2))
+    fields = sample.model_fields(robot)
+    results = []
+    for per_thread in (10**9, 4):  # one thread; then up to 6 (24 rows, 4 per thread)
+        monkeypatch.setattr(mujoco_cpu, "_MIN_PER_THREAD", per_thread)
+        monkeypatch.setattr(mujoco_cpu.os, "cpu_count", lambda: 6)
+        entries = embodiment_entries(robot, sample, GroundTruth(robot))
+        backend = MujocoCpuBackend(robot.mjmodel, 24)
+        backend.write_fields(fields)
+        consts = {n: np.stack([getattr(m, n) for m in backend.models]) for n in DERIVED_FIELDS}
+        results.append((entries, consts))
+    (one, one_consts), (many, many_consts) = results
+    assert one.keys() == many.keys()
+    for key in one:
+        assert torch.equal(one[key], many[key]), key
+    for name in DERIVED_FIELDS:
+        np.testing.assert_array_equal(one_consts[name], many_consts[name])
+        # and the pool derives what the backend recomputes for the same embodiments
+        np.testing.assert_allclose(one[f"field.{name}"].numpy(), one_consts[name], rtol=1e-12)
+
+
+def test_run_in_chunks_covers_every_row_once_and_reraises() -> None:
+    from activeid.backends.mujoco_cpu import run_in_chunks
+
+    seen = []
+    run_in_chunks(lambda rows, k: seen.extend((i, k) for i in rows), 300, threads=3)
+    assert sorted(i for i, _ in seen) == list(range(300))
+    assert {k for _, k in seen} == {0, 1, 2}
+
+    def fail(rows: range, k: int) -> None:
+        if k == 1:
+            raise ValueError("chunk 1")
+
+    with pytest.raises(ValueError, match="chunk 1"):
+        run_in_chunks(fail, 300, threads=3)
