@@ -1,9 +1,13 @@
-"""CPU MuJoCo backend: one ``MjModel``/``MjData`` per env, stepped in a loop.
+"""CPU MuJoCo backend: one ``MjModel``/``MjData`` per env, stepped in a loop over chunks of envs,
+one thread per core.
 
 Per-env models are what make per-env embodiments possible on the C engine (an ``MjModel`` holds
 one embodiment). Each control step copies the targets into every ``MjData`` and calls ``mj_step``
-``n_substeps`` times per env; state is then gathered into float64 torch tensors. The benchmark
-``benchmarks/env_throughput.py`` compares this loop with ``mujoco.rollout`` (threads).
+``n_substeps`` times per env; state is then gathered into float64 torch tensors. MuJoCo releases
+the GIL inside ``mj_step`` and ``mj_setConst``, so chunks of envs run in parallel threads
+(:func:`run_in_chunks`; on the 2-core CI machine 1.1-1.2x for Go2 and 1.4-1.5x for G1 at 64-256
+envs, ``mj_setConst`` 1.5-1.8x); each env's results do not depend on the thread count. The
+benchmark ``benchmarks/env_throughput.py`` compares this loop with ``mujoco.rollout`` (threads).
 
 MuJoCo quietly resets an ``MjData`` whose ``qpos``/``qvel``/``qacc`` became non-finite or huge
 (warnings ``mjWARN_BADQPOS/BADQVEL/BADQACC``). So that the env sees and counts such a divergence
@@ -35,30 +39,50 @@ _BAD_STATE_WARNINGS = [
 #: Below this many items per thread, :func:`run_in_chunks` stays in the calling thread.
 _MIN_PER_THREAD = 64
 
+_executor: ThreadPoolExecutor | None = None
 
-def run_in_chunks(work: Callable[[range, int], None], n: int, threads: int | None = None) -> None:
+
+def _shared_executor() -> ThreadPoolExecutor:
+    """One thread per core, started on first use and kept (a pool per call would cost more than
+    a control step of a few envs)."""
+    global _executor
+    if _executor is None:
+        _executor = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="activeid-mujoco")
+    return _executor
+
+
+def run_in_chunks(
+    work: Callable[[range, int], None],
+    n: int,
+    threads: int | None = None,
+    min_per_thread: int = _MIN_PER_THREAD,
+) -> None:
     """``work(rows, k)`` over ``k``-th contiguous chunks of ``range(n)``, one thread per chunk.
 
-    For loops over per-env MuJoCo calls that release the GIL (``mj_setConst``: measured 1.2-1.7x
-    faster on this project's 2-core CI machine with 2 threads). Each chunk's work must touch only
-    its own rows and its own ``MjModel``/``MjData`` (``k`` picks a per-thread scratch model).
+    For loops over per-env MuJoCo calls that release the GIL (``mj_setConst``, ``mj_step``; on
+    this project's 2-core CI machine two threads run them 1.5-1.8x faster). Each chunk's work must
+    touch only its own rows and its own ``MjModel``/``MjData`` (``k`` picks a per-thread scratch
+    model); the results then do not depend on the number of threads.
 
     Args:
         work: Called once per chunk with its rows and its chunk index ``k``.
         n: Number of rows.
-        threads: Chunks/threads (default: the CPU count, at most one per ``_MIN_PER_THREAD`` rows).
+        threads: Chunks (default: the CPU count), at most one per ``min_per_thread`` rows.
+        min_per_thread: Fewest rows worth a thread of their own.
     """
     if threads is None:
         threads = os.cpu_count() or 1
-    threads = max(1, min(threads, n // _MIN_PER_THREAD))
+    threads = max(1, min(threads, n // max(1, min_per_thread)))
     bounds = np.linspace(0, n, threads + 1).astype(int)
     chunks = [range(bounds[k], bounds[k + 1]) for k in range(threads)]
     if threads == 1:
         work(chunks[0], 0)
         return
-    with ThreadPoolExecutor(threads) as pool:
-        for future in [pool.submit(work, rows, k) for k, rows in enumerate(chunks)]:
-            future.result()  # re-raises a chunk's exception
+    pool = _shared_executor()
+    futures = [pool.submit(work, rows, k) for k, rows in enumerate(chunks[1:], 1)]
+    work(chunks[0], 0)  # the calling thread takes the first chunk
+    for future in futures:
+        future.result()  # re-raises a chunk's exception
 
 
 def _bad_state_count(warning_number: np.ndarray) -> int:
@@ -140,17 +164,23 @@ class MujocoCpuBackend:
         """Hold ``ctrl`` ``(N, nu)`` for ``n_substeps`` physics steps in every env."""
         ctrl_np = ctrl.detach().cpu().numpy()
         step = mujoco.mj_step
-        for i, (m, d, views) in enumerate(
-            zip(self.models, self.datas, self._data_views, strict=True)
-        ):
-            d_ctrl, d_qpos, d_qvel, d_force, warnings = views
-            d_ctrl[:] = ctrl_np[i]
-            before = _bad_state_count(warnings)
-            for _ in range(n_substeps):
-                step(m, d)
-            self._qpos[i], self._qvel[i], self._force[i] = d_qpos, d_qvel, d_force
-            if _bad_state_count(warnings) != before:
-                self._qpos[i] = np.nan
+        models, datas, views = self.models, self.datas, self._data_views
+
+        def step_rows(rows: range, _: int) -> None:
+            for i in rows:
+                m, d = models[i], datas[i]
+                d_ctrl, d_qpos, d_qvel, d_force, warnings = views[i]
+                d_ctrl[:] = ctrl_np[i]
+                before = _bad_state_count(warnings)
+                for _ in range(n_substeps):
+                    step(m, d)
+                self._qpos[i], self._qvel[i], self._force[i] = d_qpos, d_qvel, d_force
+                if _bad_state_count(warnings) != before:
+                    self._qpos[i] = np.nan
+
+        # A control step of one env is n_substeps mj_step calls (tens of microseconds each), so
+        # a few envs already pay for a thread.
+        run_in_chunks(step_rows, self.num_envs, min_per_thread=4)
 
     def write_fields(
         self,

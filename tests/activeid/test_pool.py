@@ -175,19 +175,3 @@ def test_entries_computed_in_threads_equal_one_thread(monkeypatch) -> None:
         np.testing.assert_array_equal(one_consts[name], many_consts[name])
         # and the pool derives what the backend recomputes for the same embodiments
         np.testing.assert_allclose(one[f"field.{name}"].numpy(), one_consts[name], rtol=1e-12)
-
-
-def test_run_in_chunks_covers_every_row_once_and_reraises() -> None:
-    from activeid.backends.mujoco_cpu import run_in_chunks
-
-    seen = []
-    run_in_chunks(lambda rows, k: seen.extend((i, k) for i in rows), 300, threads=3)
-    assert sorted(i for i, _ in seen) == list(range(300))
-    assert {k for _, k in seen} == {0, 1, 2}
-
-    def fail(rows: range, k: int) -> None:
-        if k == 1:
-            raise ValueError("chunk 1")
-
-    with pytest.raises(ValueError, match="chunk 1"):
-        run_in_chunks(fail, 300, threads=3)

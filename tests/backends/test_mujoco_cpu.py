@@ -1,0 +1,46 @@
+"""The CPU MuJoCo backend's threads: chunks of envs stepped and recomputed in parallel give the
+one-thread results."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from activeid.backends import mujoco_cpu
+from activeid.backends.mujoco_cpu import MujocoCpuBackend, run_in_chunks
+from activeid.robots import get_robot
+from activeid.robots.model import load_robot_model
+
+
+def test_run_in_chunks_covers_every_row_once_and_reraises() -> None:
+    seen = []
+    run_in_chunks(lambda rows, k: seen.extend((i, k) for i in rows), 300, threads=3)
+    assert sorted(i for i, _ in seen) == list(range(300))
+    assert {k for _, k in seen} == {0, 1, 2}
+
+    def fail(rows: range, k: int) -> None:
+        if k == 1:
+            raise ValueError("chunk 1")
+
+    with pytest.raises(ValueError, match="chunk 1"):
+        run_in_chunks(fail, 300, threads=3)
+
+
+def test_threaded_steps_equal_one_thread(monkeypatch) -> None:
+    """20 control steps of 12 envs under random targets, bitwise the same in 1 and 6 threads."""
+    robot = load_robot_model(get_robot("go2"))
+    gen = torch.Generator().manual_seed(0)
+    ctrls = [
+        torch.rand(12, robot.mjmodel.nu, generator=gen, dtype=torch.float64) for _ in range(20)
+    ]
+    runs = []
+    for cores in (1, 6):
+        monkeypatch.setattr(mujoco_cpu.os, "cpu_count", lambda cores=cores: cores)
+        backend = MujocoCpuBackend(robot.mjmodel, 12)
+        states = []
+        for ctrl in ctrls:
+            backend.step(ctrl, 4)
+            states.append(torch.cat([backend.qpos, backend.qvel, backend.actuator_force], -1))
+        runs.append(torch.stack(states))
+    assert torch.equal(runs[0], runs[1])
+    assert not torch.equal(runs[0][0], runs[0][-1])
