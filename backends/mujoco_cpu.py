@@ -42,8 +42,18 @@ _MIN_PER_THREAD = 64
 _executor: ThreadPoolExecutor | None = None
 
 
+def default_threads() -> int:
+    """Threads per process for the per-env MuJoCo loops: ``OMP_NUM_THREADS`` where it is set (as
+    ``torchrun`` sets it to 1 for each of several processes sharing the cores), else the CPU
+    count."""
+    try:
+        return max(1, int(os.environ.get("OMP_NUM_THREADS", "")))
+    except ValueError:
+        return os.cpu_count() or 1
+
+
 def _shared_executor() -> ThreadPoolExecutor:
-    """One thread per core, started on first use and kept (a pool per call would cost more than
+    """The worker threads, started on first use and kept (a pool per call would cost more than
     a control step of a few envs)."""
     global _executor
     if _executor is None:
@@ -55,7 +65,7 @@ def run_in_chunks(
     work: Callable[[range, int], None],
     n: int,
     threads: int | None = None,
-    min_per_thread: int = _MIN_PER_THREAD,
+    min_per_thread: int | None = None,
 ) -> None:
     """``work(rows, k)`` over ``k``-th contiguous chunks of ``range(n)``, one thread per chunk.
 
@@ -67,12 +77,14 @@ def run_in_chunks(
     Args:
         work: Called once per chunk with its rows and its chunk index ``k``.
         n: Number of rows.
-        threads: Chunks (default: the CPU count), at most one per ``min_per_thread`` rows.
-        min_per_thread: Fewest rows worth a thread of their own.
+        threads: Chunks (default: :func:`default_threads`), at most one per ``min_per_thread``
+            rows.
+        min_per_thread: Fewest rows worth a thread of their own (default ``_MIN_PER_THREAD``).
     """
     if threads is None:
-        threads = os.cpu_count() or 1
-    threads = max(1, min(threads, n // max(1, min_per_thread)))
+        threads = min(default_threads(), os.cpu_count() or 1)
+    per_thread = _MIN_PER_THREAD if min_per_thread is None else min_per_thread
+    threads = max(1, min(threads, n // max(1, per_thread)))
     bounds = np.linspace(0, n, threads + 1).astype(int)
     chunks = [range(bounds[k], bounds[k + 1]) for k in range(threads)]
     if threads == 1:

@@ -162,6 +162,7 @@ def test_entries_computed_in_threads_equal_one_thread(monkeypatch) -> None:
     for per_thread in (10**9, 4):  # one thread; then up to 6 (24 rows, 4 per thread)
         monkeypatch.setattr(mujoco_cpu, "_MIN_PER_THREAD", per_thread)
         monkeypatch.setattr(mujoco_cpu.os, "cpu_count", lambda: 6)
+        monkeypatch.setattr(mujoco_cpu, "default_threads", lambda: 6)
         entries = embodiment_entries(robot, sample, GroundTruth(robot))
         backend = MujocoCpuBackend(robot.mjmodel, 24)
         backend.write_fields(fields)

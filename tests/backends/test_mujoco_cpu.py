@@ -35,7 +35,7 @@ def test_threaded_steps_equal_one_thread(monkeypatch) -> None:
     ]
     runs = []
     for cores in (1, 6):
-        monkeypatch.setattr(mujoco_cpu.os, "cpu_count", lambda cores=cores: cores)
+        monkeypatch.setattr(mujoco_cpu, "default_threads", lambda cores=cores: cores)
         backend = MujocoCpuBackend(robot.mjmodel, 12)
         states = []
         for ctrl in ctrls:
