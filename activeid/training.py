@@ -535,7 +535,7 @@ class ActiveIdTrainer:
         robots = [(b.rows, b.model.num_joints) for b in self.base_env.blocks]
         if not self.cfg.loss.robot_groups or len({j for _, j in robots}) < 2:
             return [(idx, None) for idx in perm.chunk(groups)]
-        return list(robot_minibatches(perm, robots, groups))
+        return robot_minibatches(perm, robots, groups)
 
     def minibatch_step(
         self, sub: TensorDictBase, layout: JointLayout | None = None

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import copy
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import mujoco
@@ -215,13 +215,17 @@ class MujocoCpuBackend:
                 {name: v[i] for name, v in views.items()}, {n: v[k] for n, v in batch.items()}
             )
         if recompute:
-            ids = list(ids)
+            self.recompute_constants(ids)
 
-            def recompute_rows(rows: range, _: int) -> None:
-                for k in rows:
-                    mujoco.mj_setConst(self.models[ids[k]], self.datas[ids[k]])
+    def recompute_constants(self, env_ids: Sequence[int] | None = None) -> None:
+        """``mj_setConst`` of the given envs (default all), in one thread per core."""
+        ids = list(range(self.num_envs) if env_ids is None else env_ids)
 
-            run_in_chunks(recompute_rows, len(ids))
+        def recompute_rows(rows: range, _: int) -> None:
+            for k in rows:
+                mujoco.mj_setConst(self.models[ids[k]], self.datas[ids[k]])
+
+        run_in_chunks(recompute_rows, len(ids))
 
     def _model_field_views(self, name: str) -> list[np.ndarray]:
         """Every env's ``MjModel`` array ``name`` (views, made on first use)."""

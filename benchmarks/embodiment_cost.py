@@ -6,8 +6,8 @@ Stages (each timed over a batch of ``--num`` embodiments and reported per embodi
 * ``model_fields``: :meth:`EmbodimentSample.model_fields` (torch, batched);
 * ``apply`` = ``write`` + ``set_const``: the CPU backend's ``write_fields`` (one torch -> numpy
   conversion per batch, then :func:`write_model_fields` into each env's own ``MjModel``), then
-  ``mj_setConst`` (over the envs in one thread per core: :func:`run_in_chunks`; MuJoCo releases
-  the GIL);
+  ``MujocoCpuBackend.recompute_constants`` (``mj_setConst`` over the envs in one thread per
+  core; MuJoCo releases the GIL);
 * ``ground_truth``: :meth:`GroundTruth.compute` (Pinocchio, a loop over embodiments);
 * ``describe``: :func:`activeid.descriptions.describe` (torch, batched).
 
@@ -34,7 +34,7 @@ from typing import Any
 import mujoco
 import torch
 
-from activeid.backends.mujoco_cpu import MujocoCpuBackend, run_in_chunks
+from activeid.backends.mujoco_cpu import MujocoCpuBackend
 from activeid.descriptions import describe
 from activeid.ground_truth import GroundTruth
 from activeid.randomization import EmbodimentSampler
@@ -56,16 +56,6 @@ def _write(backend: MujocoCpuBackend, fields: dict[str, torch.Tensor]) -> None:
     backend.write_fields(fields, recompute=False)
 
 
-def _set_const(models: list[mujoco.MjModel], datas: list[mujoco.MjData]) -> None:
-    """``mj_setConst`` of every env, threaded as the backend's ``write_fields`` runs it."""
-
-    def rows(chunk: range, _: int) -> None:
-        for i in chunk:
-            mujoco.mj_setConst(models[i], datas[i])
-
-    run_in_chunks(rows, len(models))
-
-
 def bench_robot(
     robot: RobotModel, num: int, repeat: int, profile: bool
 ) -> dict[str, tuple[float, float]]:
@@ -73,7 +63,6 @@ def bench_robot(
     sampler = EmbodimentSampler(robot)
     gt = GroundTruth(robot)
     backend = MujocoCpuBackend(robot.mjmodel, num)
-    models, datas = backend.models, backend.datas
     best: dict[str, tuple[float, float]] = {}
     for r in range(repeat):
         gen = torch.Generator().manual_seed(r)
@@ -81,7 +70,7 @@ def bench_robot(
         times["sample"], sample = _timed(lambda gen=gen: sampler.sample(num, gen))
         times["model_fields"], fields = _timed(lambda sample=sample: sample.model_fields(robot))
         times["write"], _ = _timed(lambda fields=fields: _write(backend, fields))
-        times["set_const"], _ = _timed(lambda: _set_const(models, datas))
+        times["set_const"], _ = _timed(backend.recompute_constants)
         times["ground_truth"], truth = _timed(lambda sample=sample: gt.compute(sample))
         times["describe"], _ = _timed(
             lambda sample=sample, truth=truth: describe(robot, sample, truth)
