@@ -357,6 +357,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="compare the pool reset eager (0) and replayed as a CUDA graph (1; env option "
         "graph_resets; CUDA with a pool only)",
     )
+    p.add_argument(
+        "--auto-reset",
+        nargs="+",
+        type=int,
+        default=[0],
+        choices=(0, 1),
+        help="compare TorchRL's resets after the step (0) with the env resetting done envs inside "
+        "the step (1; env option auto_reset: no host read of the done flags)",
+    )
     args = p.parse_args(argv)
 
     if args.torch_threads > 0:
@@ -373,14 +382,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows: list[Row] = []
     rollout_rows: list[tuple[str, int, float, float]] = []
     cases = [
-        (r, n, p, g)
+        (r, n, p, g, a)
         for r in args.robots
         for n in args.num_envs
         for p in args.pool_size
         for g in args.graph_resets
+        for a in args.auto_reset
         if not (g and p == 0)
     ]
-    for robot, n, pool, graph in cases:
+    for robot, n, pool, graph, auto in cases:
         env = make_env(
             backend=args.backend,
             robots=(robot,),
@@ -390,6 +400,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             episode_length_s=args.episode_length_s,
             pool_size=pool,
             graph_resets=bool(graph),
+            auto_reset=bool(auto),
         )
         if args.profile and not rows:
             print(f"\n### cProfile: {robot}, {n} envs, {args.steps} steps (by own time)\n")
@@ -404,13 +415,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         ratio = float(np.median([e / r for (e, _), r in pairs]))
         share = physics_share(env, args.steps, warmup)
         label = robot if pool == 0 else f"{robot}+pool{pool}" + ("+graph" if graph else "")
+        label += "+auto_reset" if auto else ""
         rows.append(Row(label, n, env_sps, raw_sps, resets, ratio, share))
         if args.backend == "mujoco" and not args.no_rollout:
             rollout_rows.append(
                 (robot, n, *bench_cpu_rollout(env, args.steps, args.nthread, args.repeats))
             )
         print(
-            f"  {robot} N={n} pool={pool} graph={graph}: "
+            f"  {robot} N={n} pool={pool} graph={graph} auto_reset={auto}: "
             f"env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s",
             flush=True,
         )

@@ -9,7 +9,9 @@ physics-only steps/s of the same randomized models (``step_physics`` alone with 
 decimation, graph replay on CUDA). Prints a
 markdown table, the card's name, peak memory, the memory held after each timed iteration (on CUDA;
 "growth" is the last minus the first, which a long ``--iterations`` run should keep at ~0), and
-one line per configuration:
+the rollout's steps/s in the un-instrumented pass (env and inference, without the instrumented
+pass's synchronizations: what asynchronous work gains shows there), and one line per
+configuration:
 
     summary: card=<gpu name without spaces> envs=<N> \
 end_to_end_steps_per_s=<x> env_over_physics=<ratio>
@@ -89,8 +91,9 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     _phase(f"envs={cfg.env.num_envs}: warm-up iteration", t)
     t = time.perf_counter()
     allocated = []  # GiB held by tensors after each timed iteration (CUDA): growth = a leak
+    collect_sps = []  # rollout steps/s (env + inference) of the un-instrumented iterations
     for _ in range(iterations):
-        trainer.iteration_step()
+        collect_sps.append(trainer.iteration_step()["collect_steps_per_s"])
         if dev.type == "cuda":
             allocated.append(torch.cuda.memory_allocated(dev) / 2**30)
     sync(dev)
@@ -132,6 +135,7 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     return {
         "envs": cfg.env.num_envs,
         "end_to_end": frames / wall,
+        "collect_sps": sum(collect_sps) / len(collect_sps),
         "env_sps": env_sps,
         "physics_sps": phys,
         **{f"t_{k}": v for k, v in split.items()},
@@ -199,14 +203,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         r = rows[-1]
         print(f"  envs={n}: end-to-end {r['end_to_end']:,.0f} steps/s", flush=True)
     print(
-        "\n| envs | end-to-end steps/s | env steps/s (collect) | physics-only steps/s "
-        "| env/physics | physics s | glue s | inference s | r_id s | GAE s "
-        "| update s (incl. GAE) | torch peak GiB | device used GiB | growth GiB |"
+        "\n| envs | end-to-end steps/s | rollout steps/s | env steps/s (collect) "
+        "| physics-only steps/s | env/physics | physics s | glue s | inference s | r_id s "
+        "| GAE s | update s (incl. GAE) | torch peak GiB | device used GiB | growth GiB |"
     )
-    print("|" + " ---: |" * 14)
+    print("|" + " ---: |" * 15)
     for r in rows:
         print(
-            f"| {r['envs']} | {r['end_to_end']:,.0f} | {r['env_sps']:,.0f} "
+            f"| {r['envs']} | {r['end_to_end']:,.0f} | {r['collect_sps']:,.0f} "
+            f"| {r['env_sps']:,.0f} "
             f"| {r['physics_sps']:,.0f} | "
             f"{r['env_sps'] / r['physics_sps']:.2f} | {r['t_physics']:.2f} | {r['t_glue']:.2f} | "
             f"{r['t_inference']:.2f} | {r['t_reward']:.2f} | {r['t_gae']:.2f} "

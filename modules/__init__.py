@@ -13,6 +13,7 @@ configurable. This package depends on :mod:`activeid.keys` and :mod:`activeid.de
 from __future__ import annotations
 
 from activeid.modules.identifier import (
+    HiddenStatePrimer,
     IdentificationNet,
     IdentifierKeys,
     make_identifier,
@@ -38,6 +39,7 @@ from activeid.modules.urma import (
 
 __all__ = [
     "URMA",
+    "HiddenStatePrimer",
     "IdentificationLoss",
     "IdentificationNet",
     "IdentificationReward",

@@ -33,6 +33,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.data import Unbounded
 from torchrl.envs.transforms import TensorDictPrimer
 from torchrl.modules import GRUModule
 
@@ -344,9 +345,25 @@ class IdentificationNet(TensorDictSequential):
         """The env transform that adds (and resets to zero) the GRU state ``keys.hidden``.
 
         Returns:
-            A :class:`~torchrl.envs.transforms.TensorDictPrimer` for ``(L, H)`` per env.
+            A :class:`HiddenStatePrimer` for ``(L, H)`` per env.
         """
-        return self.gru.make_tensordict_primer()
+        shape = (self.num_layers, self.hidden_size)
+        return HiddenStatePrimer({self.keys.hidden: Unbounded(shape=shape)}, expand_specs=True)
+
+
+class HiddenStatePrimer(TensorDictPrimer):
+    """The identifier's GRU-state primer: zeroes the state at ``reset()``, but leaves it as it is
+    at an env's own resets (TorchRL's native auto-reset, e.g. ``LeggedEnv`` with ``auto_reset``).
+
+    The identifier zeroes the state wherever ``is_init`` is set, which the auto-reset sets, so
+    the primer's zeroing is not needed there; TorchRL's would read the reset mask on the host at
+    every step.
+    """
+
+    def _reset_on_native_autoreset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return tensordict_reset
 
     def initial_hidden(self, *batch: int, device: torch.device | str | None = None) -> torch.Tensor:
         """Zero GRU state of shape ``(*batch, L, H)``.

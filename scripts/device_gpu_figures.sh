@@ -16,12 +16,16 @@
 #   fast     issue 6: the iteration with the recipe's warp defaults plus the CUDA-graph rollout
 #            policy, at $FAST_ENVS envs (default 4096 8192 16384; minibatches of 256 envs), with
 #            the split and peak memory;
-#   memory   issue 6: the split and peak memory at 8192 and 16384 envs (minibatches of 256 envs);
+#   memory   issue 6: the split and peak memory at 8192 and 16384 envs (minibatches of 256 envs;
+#            $EXTRA, if set, adds recipe options, e.g. EXTRA=env.auto_reset=true);
 #   growth   issue 6: 15 timed iterations at 4096 envs, the memory held after each (no growth over
 #            a long run);
 #   modules  issue 4: the modules with and without torch.compile;
 #   amp      issue 6: the iteration with bf16 autocast, then also with the rollout policy as a CUDA graph;
 #   envgraph issue 3: go2 and g1 at 4096 worlds, pool resets eager against CUDA-graph replays;
+#   autoreset issue 3/6: go2 and g1 at 4096 worlds (graphed pool resets), TorchRL's resets against
+#            the env resetting itself (env.auto_reset: no host read of the done flags), then the
+#            paper-scale iteration at 4096 envs with env.auto_reset=true (compare with base);
 #   env      issue 3: env vs physics with the embodiment pool, 4096 / 8192 / 16384 worlds per robot;
 #   tests    the GPU tests (CPU/GPU parity, graphs, masked resets), but the triton GRU ones (its
 #            first use compiles and autotunes for longer than the item may take);
@@ -47,19 +51,22 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     eager) item train_4096_eager 150 7 $tt $EAGER ;;
     update) eval "item update_4096 ${UPDATE_TIMEOUT:-450} 60 python3 benchmarks/update_throughput.py ${VARIANTS:+--variants $VARIANTS}" ;;
     fast) item train_fast "${FAST_TIMEOUT:-450}" 30 $tt --num-envs ${FAST_ENVS:-4096 8192 16384} --minibatch-envs 256 $FAST ;;
-    memory) item train_8192_16384 400 9 $tt --num-envs 8192 16384 --minibatch-envs 256 ;;
+    memory) item train_8192_16384 "${MEMORY_TIMEOUT:-400}" 9 $tt --num-envs 8192 16384 --minibatch-envs 256 $EXTRA ;;
     growth) item train_growth 260 9 python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 15 ;;
     modules) item modules_compile 70 14 python3 benchmarks/modules_throughput.py --device cuda --num-envs 4096 --iters 5 --compile ;;
     amp)
       item train_4096_amp 70 7 $tt amp=true
       item train_4096_amp_graph 70 7 $tt amp=true cudagraph_policy=true ;;
+    autoreset)
+      item env_auto_reset 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 0 1
+      item train_4096_auto 150 7 $tt env.auto_reset=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
     tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 30 python3 -P -m pytest -m gpu --warp-device cuda -q -k "not triton" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
       echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
-    *) echo "unknown item: $it (warm gru split base eager update fast envgraph modules amp env memory growth tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update fast envgraph autoreset modules amp env memory growth tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"

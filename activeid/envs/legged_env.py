@@ -69,6 +69,14 @@ class EnvOptions:
             nominal state) as one CUDA graph (``tensordict.nn.CudaGraphModule``) instead of some
             400 kernel launches; the entry indices and joint noise are drawn outside the graph,
             from the same generator, so the results are those of the eager reset. Ignored on CPU.
+        auto_reset: Reset the done envs inside the step (TorchRL's native auto-reset): then
+            ``step_and_maybe_reset`` reads no done flag on the host, so on CUDA the host queues the
+            next steps while the GPU runs this one. As without it, the step's ``"next"`` holds the
+            terminal observation (the env puts it back where TorchRL's native auto-reset leaves
+            NaN, also the floating-point entries of transforms) and the next root the reset one,
+            with ``is_init`` set. The data equal those of TorchRL's resets but, on CUDA, for the
+            device generator's draws: pool resets then draw at every step, not only at steps
+            where an env is done. Pays on CUDA with a pool; on the CPU it only adds copies.
     """
 
     num_envs: int = 4
@@ -79,6 +87,7 @@ class EnvOptions:
     pool_size: int = 0
     pool_refresh: int = 0
     graph_resets: bool = False
+    auto_reset: bool = False
 
 
 @dataclass
@@ -198,6 +207,14 @@ class LeggedEnv(EnvBase):
         self._init_buffers()
         self._make_specs()
         self._set_seed(seed)
+        #: The last step's observation entries before :meth:`_auto_reset` (put back into its
+        #: ``"next"`` by :meth:`_post_step_mdp_hooks`).
+        self._terminal: TensorDictBase | None = None
+        #: That step's ``"next"``, until :meth:`_reset_on_native_autoreset` has completed it.
+        self._pending_next: TensorDictBase | None = None
+        if cfg.auto_reset:
+            # The flag TorchRL (and TransformedEnv, which copies it) reads for native auto-reset.
+            self._torchrl_native_autoreset = True
 
     # ----------------------------------------------------------------------------------- setup
     def _init_buffers(self) -> None:
@@ -573,7 +590,72 @@ class LeggedEnv(EnvBase):
         out.set(keys.TERMINATED, terminated)
         out.set(keys.TRUNCATED, truncated)
         out.set(keys.DONE, terminated | truncated)
+        if self.cfg.auto_reset:
+            self._auto_reset(out, (terminated | truncated).squeeze(-1))
         return out
+
+    def _constant_buffers(self) -> dict:
+        """The :attr:`constant_keys` entries and the env buffers they hold."""
+        return {
+            keys.JOINT_MASK: self.joint_mask,
+            keys.NOMINAL_JOINT_DESCRIPTION: self.nominal_joint_desc,
+            keys.NOMINAL_GENERAL_DESCRIPTION: self.nominal_general_desc,
+            keys.ROBOT_ID: self.robot_id,
+        }
+
+    def _auto_reset(self, out: TensorDictBase, done: torch.Tensor) -> None:
+        """Reset the ``done`` rows now (``auto_reset``) and write their reset observation into
+        ``out`` (in place); ``out``'s terminal observation entries are kept for
+        :meth:`_post_step_mdp_hooks`. Full-batch ``torch.where``: no host read with a pool (on
+        the CPU, where reading the flags costs nothing, a step without a done env skips it)."""
+        if self.device.type == "cpu" and not done.any():  # a free check on the CPU
+            return
+        # A new structure over the same tensors: out's nested entries are replaced below.
+        self._terminal = out.select(*self.observation_spec.keys()).clone(recurse=False)
+        self._reset_rows(done)
+        zeros = torch.zeros(self.num_envs, 1, dtype=torch.int64, device=self.device)
+        fresh = self._observe(zeros, zeros).exclude(*self.constant_keys)
+        cond = done.view(-1, 1)
+        out.update(
+            fresh.apply(
+                lambda new, old: torch.where(cond.view(-1, *([1] * (new.dim() - 1))), new, old),
+                self._terminal.select(*fresh.keys(True, True)),
+            )
+        )
+
+    def _post_step_mdp_hooks(
+        self, tensordict: TensorDictBase, tensordict_: TensorDictBase
+    ) -> tuple[TensorDictBase, TensorDictBase]:
+        """With ``auto_reset``: put the step's terminal observation back into its ``"next"``,
+        where TorchRL's native auto-reset has NaN-filled (or zeroed) the done rows."""
+        if self.cfg.auto_reset:
+            nxt = tensordict.get("next")
+            if self._terminal is not None:
+                nxt.update(self._terminal)
+                self._terminal, self._pending_next = None, nxt
+            nxt.update(self._constant_buffers())  # TorchRL's fill made copies of them
+        return tensordict, tensordict_
+
+    def _reset_on_native_autoreset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        """With ``auto_reset``, once TorchRL has built the next root: the floating-point entries
+        of transforms (e.g. a recurrent state, an episode return) go back into the step's
+        ``"next"`` too, from the copies TorchRL kept in the root before NaN-filling them (integer
+        and boolean ones stay zero in done rows: ``is_init`` is false there, as it should be); the
+        root's constant entries become the env buffers again (TorchRL hands out clones), so that
+        consumers may keep storing them once."""
+        nxt, self._pending_next = self._pending_next, None
+        if nxt is not None:
+            own = {*self.observation_spec.keys(True, True), *self.reward_keys, *self.done_keys}
+            for key in nxt.keys(True, True):
+                value = tensordict_reset.get(key, None)
+                if key not in own and value is not None and value.is_floating_point():
+                    # A copy: the transforms' own reset hooks run on the root next.
+                    nxt.set(key, value.clone())
+        for key, buffer in self._constant_buffers().items():
+            tensordict_reset.set(key, buffer)
+        return tensordict_reset
 
     def step_physics(self, target: torch.Tensor, limits: torch.Tensor | None = None) -> None:
         """Advance every robot's simulator by one control step (``SUBSTEPS`` physics steps).
@@ -630,14 +712,7 @@ class LeggedEnv(EnvBase):
         n = self.num_envs
         return TensorDict(
             {
-                keys.OBS: {
-                    "joint_state": js,
-                    "general_state": gs,
-                    # Never modified in place, so shared rather than copied every step.
-                    "joint_mask": self.joint_mask,
-                    "joint_description": self.nominal_joint_desc,
-                    "general_description": self.nominal_general_desc,
-                },
+                keys.OBS: {"joint_state": js, "general_state": gs},
                 keys.TARGET: {
                     "joint": self.true_joint_norm.clone(),
                     "general": self.true_general_norm.clone(),
@@ -650,8 +725,9 @@ class LeggedEnv(EnvBase):
                     "inertia": self.gt_inertia.clone(),
                 },
                 keys.INFO: {"nan_resets": nan_resets, "overflow_resets": overflow_resets},
-                keys.ROBOT_ID: self.robot_id,
                 keys.STEP_COUNT: self.step_count.clone(),
+                # Never modified in place, so shared rather than copied every step.
+                **self._constant_buffers(),
             },
             batch_size=[n],
             device=self.device,

@@ -96,9 +96,10 @@ def test_env_check_specs_single_robot() -> None:
     check_env_specs(env, seed=None)
 
 
-def test_env_check_specs_multi_robot_padded() -> None:
+@pytest.mark.parametrize("auto_reset", [False, True])
+def test_env_check_specs_multi_robot_padded(auto_reset: bool) -> None:
     """check_env_specs passes for go2 + g1, padded to J = 29 with the right joint masks."""
-    env = _make(2, robots=("go2", "g1"))
+    env = _make(2, robots=("go2", "g1"), auto_reset=auto_reset)
     assert env.max_joints == 29
     check_env_specs(env, seed=None)
     td = env.reset()
@@ -345,23 +346,66 @@ def test_env_action_scale_acts_on_dynamics() -> None:
 
 
 # ------------------------------------------------------------------------ TorchRL integration
-def test_env_transformed_env_with_standard_transforms() -> None:
-    """The env works under InitTracker, StepCounter and RewardSum."""
+@pytest.mark.parametrize("auto_reset", [False, True])
+def test_env_transformed_env_with_standard_transforms(auto_reset: bool) -> None:
+    """The env works under InitTracker, StepCounter and RewardSum, also across resets."""
     env = TransformedEnv(
-        _make(2, alive_reward=1.0), Compose(InitTracker(), StepCounter(), RewardSum())
+        _make(2, alive_reward=1.0, episode_length_s=0.06, auto_reset=auto_reset),  # 3 steps
+        Compose(InitTracker(), StepCounter(), RewardSum()),
     )
     check_env_specs(env, seed=None)
     r = env.rollout(5, break_when_any_done=False)
-    assert r[keys.IS_INIT][:, 0].all() and not r[keys.IS_INIT][:, 1:].any()
-    assert r["next", keys.STEP_COUNT][:, -1].flatten().tolist() == [5, 5]
-    assert torch.allclose(r["next", "episode_reward"][:, -1], torch.full((2, 1), 5.0))
+    assert r[keys.IS_INIT][:, [0, 3]].all() and not r[keys.IS_INIT][:, [1, 2, 4]].any()
+    assert r["next", keys.STEP_COUNT][:, -1].flatten().tolist() == [2, 2]
+    assert r["next", keys.TRUNCATED][:, 2].all()
+    assert torch.allclose(r["next", "episode_reward"][:, 2], torch.full((2, 1), 3.0))
+    assert torch.allclose(r["next", "episode_reward"][:, -1], torch.full((2, 1), 2.0))
 
 
-def test_env_collector_random_policy() -> None:
+def test_env_auto_reset_gives_the_data_of_torchrl_resets() -> None:
+    """An env that resets itself (``auto_reset``, TorchRL's native auto-reset) yields what
+    TorchRL's resets do: the same steps, "next" holding the terminal observation and the next
+    root the reset one, also inside transforms; with a pool (1 entry, so the draws at steps
+    without a reset do not matter) and without (fresh samples)."""
+    for options in ({}, {"pool_size": 1}):
+        runs = []
+        for auto_reset in (False, True):
+            env = _make(
+                4,
+                robots=("go2", "g1"),
+                episode_length_s=0.1,
+                init_joint_noise=0.0 if options else 0.05,
+                alive_reward=1.0,
+                auto_reset=auto_reset,
+                **options,
+            )
+            env = TransformedEnv(env, Compose(InitTracker(), RewardSum()))
+            td = env.reset()
+            env.base_env.step_count[0] = 2  # env 0 ends alone: partial resets
+            steps, roots = [], []
+            for a in _actions(env.base_env, 12):
+                td.set(keys.ACTION, a)
+                step, td = env.step_and_maybe_reset(td)
+                steps.append(step)
+                roots.append(td.exclude(keys.ACTION))
+            runs.append((torch.stack(steps, 1), torch.stack(roots, 1)))
+        (plain, plain_roots), (auto, auto_roots) = runs
+        done = plain["next", keys.DONE].squeeze(-1)
+        assert done[0, 2] and not done[1:, 2].any() and done[1:, 4].all()
+        for a, b in ((plain, auto), (plain_roots, auto_roots)):
+            assert set(a.keys(True, True)) == set(b.keys(True, True))
+            for key in a.keys(True, True):
+                assert torch.equal(a.get(key), b.get(key)), (options, key)
+        assert auto_roots[keys.IS_INIT][0, 2] and not auto_roots[keys.IS_INIT][1:, 2].any()
+        assert auto["next", "episode_reward"][0, 2].item() == 3.0  # a transform's, at a reset
+
+
+@pytest.mark.parametrize("auto_reset", [False, True])
+def test_env_collector_random_policy(auto_reset: bool) -> None:
     """A TorchRL Collector with a random policy yields 2 full batches."""
     from torchrl.collectors import Collector
 
-    env = _make(2, episode_length_s=0.1)
+    env = _make(2, episode_length_s=0.1, auto_reset=auto_reset)
     collector = Collector(env, policy=None, frames_per_batch=8, total_frames=16)
     batches = []
     try:

@@ -88,3 +88,62 @@ def test_graph_resets_match_eager_resets() -> None:
     assert len(writers) == 2 and all(isinstance(w, CudaGraphModule) for w in writers)
     assert torch.equal(targets[1], targets[0])
     torch.testing.assert_close(states[1], states[0], atol=1e-4, rtol=0)
+
+
+def test_auto_reset_on_cuda_gives_the_data_of_torchrl_resets() -> None:
+    """On CUDA with graphed pool resets, an env that resets itself (auto_reset) yields the steps
+    of TorchRL's resets (a 1-entry pool and no joint noise, so the draws at steps without a reset
+    do not matter)."""
+    runs = []
+    for auto_reset in (False, True):
+        env = make_env(
+            backend="warp",
+            device="cuda",
+            robots=("go2", "g1"),
+            num_envs=8,
+            pool_size=1,
+            episode_length_s=0.1,
+            graph_resets=True,
+            auto_reset=auto_reset,
+        )
+        gen = torch.Generator().manual_seed(0)
+        td, steps = env.reset(), []
+        for _ in range(12):
+            td["action"] = (torch.rand(8, env.max_joints, generator=gen) * 2 - 1).to(env.device)
+            step, td = env.step_and_maybe_reset(td)
+            steps.append(step.cpu())
+        runs.append(torch.stack(steps, 1))
+    plain, auto = runs
+    assert plain["next", "done"].any()
+    for key in plain.keys(True, True):
+        torch.testing.assert_close(auto.get(key), plain.get(key), atol=1e-5, rtol=0, msg=str(key))
+
+
+def test_auto_reset_step_makes_no_host_synchronization() -> None:
+    """With a pool, graphed pool resets and auto_reset, ``step_and_maybe_reset`` never waits for
+    the GPU (torch's sync debug mode raises on any synchronizing call), also at steps where envs
+    are reset."""
+    env = make_env(
+        backend="warp",
+        device="cuda",
+        robots=("go2", "g1"),
+        num_envs=8,
+        pool_size=4,
+        episode_length_s=0.1,
+        graph_resets=True,
+        auto_reset=True,
+    )
+    td = env.reset()
+    action = torch.zeros(8, env.max_joints, device=env.device)
+    for _ in range(6):  # warm-up: graph captures synchronize
+        td["action"] = action
+        _, td = env.step_and_maybe_reset(td)
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        for _ in range(6):  # 5-step episodes: resets among them
+            td["action"] = action
+            _, td = env.step_and_maybe_reset(td)
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert env.step_count.max().item() <= 5

@@ -288,6 +288,29 @@ def test_collect_equals_stacked_steps_and_shares_constants():
         assert batch.get(("next", *key)) is batch.get(key), key
 
 
+def test_auto_reset_env_gives_the_rollout_and_rewards_of_torchrl_resets():
+    """With ``env.auto_reset`` (the env resets itself, TorchRL's native auto-reset) the trainer
+    collects the same rollout, and r_id the same rewards: the GRU state and terminal observations
+    of done rows are put back where TorchRL's native auto-reset leaves NaN."""
+    short = ["env.num_envs=4", "env.episode_length_s=0.2", "env.init_joint_noise=0.05"]
+    batches = []
+    for auto_reset in ("false", "true"):
+        args = [*TINY, *short, f"env.auto_reset={auto_reset}", "logger.backend=''"]
+        trainer = ActiveIdTrainer(load_cfg(CONFIG, args))
+        trainer.base_env.step_count[0] = 7  # env 0 ends alone at steps 3 and 13
+        torch.manual_seed(1)
+        batch = trainer.collect(24)
+        trainer.reward(batch)
+        batches.append(batch)
+    plain, auto = batches
+    done = plain.get(("next", keys.DONE)).squeeze(-1)
+    assert done[0, 2] and not done[1:, 2].any() and done[1:, 9].all()
+    assert set(plain.keys(True, True)) == set(auto.keys(True, True))
+    for key in plain.keys(True, True):
+        assert torch.equal(plain.get(key), auto.get(key)), key
+    assert auto.get(keys.JOINT_MASK).stride(1) == 0  # constants still stored once
+
+
 def test_select_rows_keeps_time_repeated_entries_as_views():
     """Minibatch rows: the values of ``batch[index]``, with the entries that repeat over time
     still stride-0 views (so the networks compute them once per sequence)."""
