@@ -636,14 +636,22 @@ class ActiveIdTrainer:
             nxt.get(keys.TRUE_GENERAL_PHYSICAL),
             nxt.get(keys.JOINT_MASK),
         )
-        rid = batch.get(keys.ROBOT_ID)
+        rid = batch.get(keys.ROBOT_ID).flatten()
+        names = self.base_env.robot_names
+        # Per-robot sums on the device and one host read (not one per robot and field).
+        table = torch.stack(
+            [
+                torch.ones_like(rid, dtype=torch.float64),
+                *(e.flatten().double() for e in errors.values()),
+            ],
+            -1,
+        )
+        sums = table.new_zeros(len(names), table.shape[-1]).index_add_(0, rid, table).tolist()
         out = {}
-        for r, name in enumerate(self.base_env.robot_names):
-            sel = rid == r
-            if not sel.any():
-                continue
-            for field, e in errors.items():
-                out[f"{name}/error_{field}"] = float(e[sel].mean())
+        for name, (count, *totals) in zip(names, sums, strict=True):
+            if count:
+                for field, total in zip(errors, totals, strict=True):
+                    out[f"{name}/error_{field}"] = total / count
         return out
 
     def iteration_step(self) -> dict[str, float]:

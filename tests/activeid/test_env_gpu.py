@@ -90,22 +90,27 @@ def test_graph_resets_match_eager_resets() -> None:
     torch.testing.assert_close(states[1], states[0], atol=1e-4, rtol=0)
 
 
+def _graphed_pool_env(pool_size: int, auto_reset: bool) -> object:
+    """go2 + g1, 8 envs on CUDA, 5-step episodes, graphed pool resets."""
+    return make_env(
+        backend="warp",
+        device="cuda",
+        robots=("go2", "g1"),
+        num_envs=8,
+        pool_size=pool_size,
+        episode_length_s=0.1,
+        graph_resets=True,
+        auto_reset=auto_reset,
+    )
+
+
 def test_auto_reset_on_cuda_gives_the_data_of_torchrl_resets() -> None:
     """On CUDA with graphed pool resets, an env that resets itself (auto_reset) yields the steps
     of TorchRL's resets (a 1-entry pool and no joint noise, so the draws at steps without a reset
     do not matter)."""
     runs = []
     for auto_reset in (False, True):
-        env = make_env(
-            backend="warp",
-            device="cuda",
-            robots=("go2", "g1"),
-            num_envs=8,
-            pool_size=1,
-            episode_length_s=0.1,
-            graph_resets=True,
-            auto_reset=auto_reset,
-        )
+        env = _graphed_pool_env(pool_size=1, auto_reset=auto_reset)
         gen = torch.Generator().manual_seed(0)
         td, steps = env.reset(), []
         for _ in range(12):
@@ -123,16 +128,7 @@ def test_auto_reset_step_makes_no_host_synchronization() -> None:
     """With a pool, graphed pool resets and auto_reset, ``step_and_maybe_reset`` never waits for
     the GPU (torch's sync debug mode raises on any synchronizing call), also at steps where envs
     are reset."""
-    env = make_env(
-        backend="warp",
-        device="cuda",
-        robots=("go2", "g1"),
-        num_envs=8,
-        pool_size=4,
-        episode_length_s=0.1,
-        graph_resets=True,
-        auto_reset=True,
-    )
+    env = _graphed_pool_env(pool_size=4, auto_reset=True)
     td = env.reset()
     action = torch.zeros(8, env.max_joints, device=env.device)
     for _ in range(6):  # warm-up: graph captures synchronize

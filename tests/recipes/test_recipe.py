@@ -425,3 +425,27 @@ def test_robot_groups_step_equals_the_padded_step():
     for a, b in zip(plain.params, grouped.params, strict=True):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
     assert any(not torch.equal(a, b) for a, b in zip(before, plain.params, strict=True))
+
+
+def test_robot_errors_are_the_per_robot_means_of_the_field_errors():
+    """The logged per-robot errors are each robot's mean of the per-sample field errors."""
+    from activeid.modules.loss import physical_field_errors
+
+    trainer = ActiveIdTrainer(load_cfg(CONFIG, [*TINY, "env.num_envs=4", "logger.backend=''"]))
+    batch = trainer.collect(8)
+    trainer.reward(batch)
+    logged = trainer.robot_errors(batch)
+    nxt = batch.get("next")
+    errors = physical_field_errors(
+        nxt.get(trainer.identifier.keys.pred_joint),
+        nxt.get(trainer.identifier.keys.pred_general),
+        nxt.get(keys.TRUE_JOINT_PHYSICAL),
+        nxt.get(keys.TRUE_GENERAL_PHYSICAL),
+        nxt.get(keys.JOINT_MASK),
+    )
+    rid = batch.get(keys.ROBOT_ID)
+    assert len(logged) == 2 * len(errors)
+    for r, name in enumerate(trainer.base_env.robot_names):
+        for field, e in errors.items():
+            expected = e[rid == r].double().mean().item()
+            assert logged[f"{name}/error_{field}"] == pytest.approx(expected, rel=1e-6), field

@@ -125,6 +125,26 @@ def test_graph_rollout_policy_matches_the_eager_policy() -> None:
     assert trainer.rollout_policy is not trainer.policy, "the capture failed: eager fallback"
 
 
+def test_auto_reset_rollout_makes_no_host_synchronization() -> None:
+    """With the env resetting itself (env.auto_reset, graphed pool resets) and the scan GRU, the
+    trainer's rollout (policy, identifier state, env step, resets, buffer writes) never waits for
+    the GPU: torch's sync debug mode raises on any synchronizing call."""
+    trainer = _trainer(
+        "identifier.recurrent_backend=scan",
+        "env.graph_resets=true",
+        "env.auto_reset=true",
+        "env.episode_length_s=0.1",  # 5-step episodes: resets inside the rollout
+    )
+    trainer.collect(8)  # warm-up: graph captures synchronize
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        batch = trainer.collect(8)
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert batch.get(("next", "done")).any()
+
+
 def test_triton_gru_backend_matches_cudnn_pad_backend() -> None:
     """The identification loss over rollout sequences (with resets inside them) is the same with
     TorchRL's triton GRU kernel as with cuDNN over the split-and-padded segments."""
