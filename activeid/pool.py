@@ -19,6 +19,7 @@ would compute the same quantities in float32 with ``set_const``.
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np
@@ -71,14 +72,16 @@ def embodiment_entries(
     sample: EmbodimentSample,
     truth: GroundTruth,
     scratch: mujoco.MjModel | None = None,
+    derived_fields: Sequence[str] = DERIVED_FIELDS,
 ) -> dict[str, torch.Tensor]:
     """Everything a reset writes for each embodiment of ``sample``: the
-    :func:`embodiment_targets` plus the model fields (with derived constants) under
-    ``field.<mujoco name>`` ``(N, *shape)``, float64 on the CPU."""
+    :func:`embodiment_targets` plus the model fields under ``field.<mujoco name>``
+    ``(N, *shape)``, float64 on the CPU, with the ``derived_fields`` as ``mj_setConst`` leaves
+    them (a derived field that is also sampled, such as a geom bound, takes the derived value)."""
     fields = sample.model_fields(robot)
     n = sample.batch_size[0]
     first = scratch if scratch is not None else copy.copy(robot.mjmodel)
-    derived = {name: np.empty((n, *getattr(first, name).shape)) for name in DERIVED_FIELDS}
+    derived = {name: np.empty((n, *getattr(first, name).shape)) for name in derived_fields}
     batch = {name: v.numpy() for name, v in fields.items()}
 
     def fill(rows: range, k: int) -> None:
@@ -89,7 +92,7 @@ def embodiment_entries(
         for i in rows:
             write_model_fields(views, {key: v[i] for key, v in batch.items()})
             mujoco.mj_setConst(m, d)
-            for name in DERIVED_FIELDS:
+            for name in derived_fields:
                 derived[name][i] = getattr(m, name)
 
     run_in_chunks(fill, n)
@@ -110,6 +113,7 @@ class EmbodimentPool:
         generator: CPU generator for sampling (the env's).
         device: Device of the entries.
         field_dtype: Dtype of the model-field entries (the backend's).
+        derived_fields: The derived constants to precompute (the backend's ``derived_fields``).
     """
 
     def __init__(
@@ -121,11 +125,13 @@ class EmbodimentPool:
         generator: torch.Generator,
         device: torch.device,
         field_dtype: torch.dtype,
+        derived_fields: Sequence[str] = DERIVED_FIELDS,
     ) -> None:
         if size < 1:
             raise ValueError(f"pool size must be >= 1, got {size}")
         self.robot, self.sampler, self.truth = robot, sampler, truth
         self.size, self.device, self.field_dtype = size, device, field_dtype
+        self.derived_fields = tuple(derived_fields)
         self._scratch = copy.copy(robot.mjmodel)
         self._next = 0
         first = self._make(size, generator)
@@ -138,7 +144,11 @@ class EmbodimentPool:
 
     def _make(self, n: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
         entries = embodiment_entries(
-            self.robot, self.sampler.sample(n, generator), self.truth, self._scratch
+            self.robot,
+            self.sampler.sample(n, generator),
+            self.truth,
+            self._scratch,
+            self.derived_fields,
         )
         out = {}
         for k, v in entries.items():

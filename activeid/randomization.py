@@ -81,6 +81,19 @@ DERIVED_FIELDS: tuple[str, ...] = (
     "actuator_acc0",
 )
 
+#: Further constants that ``mj_setConst`` derives and CPU MuJoCo reads, but mujoco_warp does not
+#: keep per world: whether a geom's frame is its body's or inertial frame (``geom_sameframe``: a
+#: randomized COM or geom offset changes it), the geom bounds it recomputes and the midphase's
+#: bounding-volume boxes (collision detection), and each dof's inertia and length at ``qpos0``.
+CPU_DERIVED_FIELDS: tuple[str, ...] = (
+    "geom_sameframe",
+    "geom_rbound",
+    "geom_aabb",
+    "bvh_aabb",
+    "dof_M0",
+    "dof_length",
+)
+
 
 @dataclass
 class RandomizationCfg:

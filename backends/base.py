@@ -35,6 +35,10 @@ class PhysicsBackend(Protocol):
     nq: int
     nv: int
     nu: int
+    #: The model constants this simulator derives from the randomized fields and keeps per env
+    #: (a subset of what ``mj_setConst`` computes): what a reset from precomputed constants (the
+    #: embodiment pool, ``write_fields(..., recompute=False)``) must write along with the fields.
+    derived_fields: tuple[str, ...]
 
     @property
     def qpos(self) -> torch.Tensor:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from activeid.backends.base import RANDOMIZED_FIELDS
-from activeid.randomization import DERIVED_FIELDS, write_model_fields
+from activeid.randomization import CPU_DERIVED_FIELDS, DERIVED_FIELDS, write_model_fields
 
 _BAD_STATE_WARNINGS = [
     int(mujoco.mjtWarning.mjWARN_BADQPOS),
@@ -113,6 +113,9 @@ class MujocoCpuBackend:
         num_envs: Number of envs N.
         device: Torch device of the tensors it returns (the simulation itself runs on the CPU).
     """
+
+    #: Every constant ``mj_setConst`` derives that this engine reads (see the contract).
+    derived_fields: tuple[str, ...] = (*DERIVED_FIELDS, *CPU_DERIVED_FIELDS)
 
     def __init__(
         self, mjmodel: mujoco.MjModel, num_envs: int, device: str | torch.device = "cpu"
@@ -248,12 +251,8 @@ class MujocoCpuBackend:
         for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
             mujoco.mj_getState(m, d, state[i], spec)
         out = {"integration": torch.from_numpy(state)}
-        out.update(
-            {
-                f"model.{name}": self.read_field(name).cpu()
-                for name in (*RANDOMIZED_FIELDS, *DERIVED_FIELDS)
-            }
-        )
+        names = dict.fromkeys((*RANDOMIZED_FIELDS, *self.derived_fields))
+        out.update({f"model.{name}": self.read_field(name).cpu() for name in names})
         return out
 
     def set_state(self, state: Mapping[str, torch.Tensor]) -> None:

@@ -162,6 +162,10 @@ class MujocoWarpBackend:
         NotImplementedError: The model uses a feature mujoco_warp lacks (raised by ``put_model``).
     """
 
+    #: The constants ``set_const`` derives per world (see the contract): the invweights,
+    #: subtree masses and ``actuator_acc0``, and the geom bounds it recomputes from the sizes.
+    derived_fields: tuple[str, ...] = (*DERIVED_FIELDS, "geom_rbound", "geom_aabb")
+
     def __init__(
         self,
         mjmodel: mujoco.MjModel,

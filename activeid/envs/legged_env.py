@@ -212,6 +212,10 @@ class LeggedEnv(EnvBase):
         self._terminal: TensorDictBase | None = None
         #: That step's ``"next"``, until :meth:`_reset_on_native_autoreset` has completed it.
         self._pending_next: TensorDictBase | None = None
+        #: The env's own output entries (the rest of a step's "next" belongs to transforms).
+        self._own_keys = frozenset(
+            (*self.observation_spec.keys(True, True), *self.reward_keys, *self.done_keys)
+        )
         if cfg.auto_reset:
             # The flag TorchRL (and TransformedEnv, which copies it) reads for native auto-reset.
             self._torchrl_native_autoreset = True
@@ -334,6 +338,7 @@ class LeggedEnv(EnvBase):
                     self.rng,
                     self.device,
                     b.backend.dtype,
+                    b.backend.derived_fields,
                 )
 
     def refresh_pools(self, count: int | None = None) -> None:
@@ -647,10 +652,11 @@ class LeggedEnv(EnvBase):
         consumers may keep storing them once."""
         nxt, self._pending_next = self._pending_next, None
         if nxt is not None:
-            own = {*self.observation_spec.keys(True, True), *self.reward_keys, *self.done_keys}
             for key in nxt.keys(True, True):
+                if key in self._own_keys:
+                    continue
                 value = tensordict_reset.get(key, None)
-                if key not in own and value is not None and value.is_floating_point():
+                if value is not None and value.is_floating_point():
                     # A copy: the transforms' own reset hooks run on the root next.
                     nxt.set(key, value.clone())
         for key, buffer in self._constant_buffers().items():

@@ -38,18 +38,32 @@ def _run(env, steps: int, seed: int = 1) -> torch.Tensor:  # noqa: ANN001
     return torch.stack(out)
 
 
+def _model_arrays(m: mujoco.MjModel) -> dict[str, np.ndarray]:
+    """Every array of an ``MjModel`` (and its statistics), copied, but the cameras' and lights'
+    (rendering only)."""
+    out = {f"stat.{k}": np.array(getattr(m.stat, k)) for k in ("meaninertia", "meanmass")}
+    for name in dir(m):
+        if name.startswith(("_", "cam_", "light_")):
+            continue
+        value = getattr(m, name, None)
+        if isinstance(value, np.ndarray):
+            out[name] = value.copy()
+    return out
+
+
 def test_pool_reset_writes_consistent_derived_constants() -> None:
-    """After a pool reset, re-running mj_setConst changes no derived constant of any env."""
+    """After a pool reset, re-running mj_setConst changes nothing in any env's model: the pool
+    writes every constant it derives that the simulation reads (geometry frames and bounds
+    included), not only the invweights."""
     env = _pool_env()
     env.reset()
     for block in env.blocks:
         for m in block.backend.models:
             fresh = copy.copy(m)
             mujoco.mj_setConst(fresh, mujoco.MjData(fresh))
-            for name in DERIVED_FIELDS:
-                np.testing.assert_allclose(
-                    getattr(m, name), getattr(fresh, name), rtol=1e-12, atol=1e-12
-                )
+            after = _model_arrays(fresh)
+            for name, value in _model_arrays(m).items():
+                np.testing.assert_allclose(value, after[name], rtol=1e-12, atol=1e-12, err_msg=name)
 
 
 def test_pool_partial_reset_touches_only_masked_rows() -> None:

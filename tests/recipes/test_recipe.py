@@ -87,9 +87,17 @@ def test_recipe_smoke_train_resume_evaluate(tmp_path: Path) -> None:
     assert "rotor_inertia" in table and "total_mass" in table and "sine" in table
 
 
-def test_resume_is_exact(tmp_path: Path) -> None:
-    """N iterations straight equal N/2, checkpoint, resume into a new trainer, N/2 (bit for bit)."""
-    cfg = load_cfg(CONFIG, [*TINY, "collector.total_frames=128"])
+SHORT_EPISODES = "env.episode_length_s=0.2"  # 10 steps: resets inside every 16-step rollout
+
+
+@pytest.mark.parametrize(
+    "env_args", [[], [SHORT_EPISODES], [SHORT_EPISODES, "env.auto_reset=true"]]
+)
+def test_resume_is_exact(tmp_path: Path, env_args: list[str]) -> None:
+    """N iterations straight equal N/2, checkpoint, resume into a new trainer, N/2 (bit for bit);
+    also with episodes ending inside the rollouts (the resumed models must hold every constant
+    the resets derived), by TorchRL's resets or the env's own."""
+    cfg = load_cfg(CONFIG, [*TINY, "collector.total_frames=128", *env_args])
     straight = ActiveIdTrainer(cfg)
     for _ in range(4):
         straight.iteration_step()
