@@ -51,6 +51,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 from timing import card_name, sync
 
 from activeid.envs import LeggedEnv
@@ -102,20 +103,32 @@ def _timed(
     return best
 
 
+def _random_action_loop(
+    env: LeggedEnv, on_step: Callable[[TensorDictBase], None] | None = None
+) -> Callable[[], None]:
+    """A function whose every call is one random-action ``step_and_maybe_reset`` of ``env``,
+    continuing from a fresh reset; ``on_step`` sees each step's output."""
+    state = {"td": env.reset()}
+
+    def one() -> None:
+        out, state["td"] = env.step_and_maybe_reset(env.rand_action(state["td"]))
+        if on_step is not None:
+            on_step(out)
+
+    return one
+
+
 def bench_env(env: LeggedEnv, steps: int, warmup: int, repeats: int) -> tuple[float, float]:
     """Env control steps per second, and episode ends per env step, of a random-action loop."""
-    state = {"td": env.reset()}
     # Episode ends are summed on the device, so that counting them adds no host synchronization.
     ends = torch.zeros((), dtype=torch.int64, device=env.device)
     calls = [0]
 
-    def one() -> None:
-        td = env.rand_action(state["td"])
-        out, state["td"] = env.step_and_maybe_reset(td)
+    def count(out: TensorDictBase) -> None:
         ends.add_(out["next", "done"].sum())
         calls[0] += 1
 
-    seconds = _timed(one, steps, warmup, env.device, repeats)
+    seconds = _timed(_random_action_loop(env, count), steps, warmup, env.device, repeats)
     return env.num_envs * steps / seconds, int(ends) / (env.num_envs * calls[0])
 
 
@@ -142,12 +155,7 @@ def physics_share(env: LeggedEnv, steps: int, warmup: int) -> float:
         wrapped.append(b.backend)
         b.backend.step = timed
     try:
-        state = {"td": env.reset()}
-
-        def one() -> None:
-            td = env.rand_action(state["td"])
-            _, state["td"] = env.step_and_maybe_reset(td)
-
+        one = _random_action_loop(env)
         for _ in range(warmup):
             one()
         physics[0] = 0.0
@@ -271,12 +279,11 @@ def bench_cpu_rollout(
 
 def profile_env(env: LeggedEnv, steps: int, top: int = 25) -> str:
     """Profile ``steps`` env steps with cProfile (cumulative time), as text."""
-    td = env.reset()
+    one = _random_action_loop(env)
     prof = cProfile.Profile()
     prof.enable()
     for _ in range(steps):
-        td = env.rand_action(td)
-        _, td = env.step_and_maybe_reset(td)
+        one()
     prof.disable()
     buf = io.StringIO()
     stats = pstats.Stats(prof, stream=buf).sort_stats("tottime")
