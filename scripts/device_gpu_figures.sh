@@ -17,7 +17,8 @@
 #            policy, at $FAST_ENVS envs (default 4096 8192 16384; minibatches of 256 envs), with
 #            the split and peak memory;
 #   memory   issue 6: the split and peak memory at 8192 and 16384 envs (minibatches of 256 envs;
-#            $EXTRA, if set, adds recipe options, e.g. EXTRA=env.auto_reset=true);
+#            $EXTRA, if set, adds recipe options, e.g. EXTRA=env.auto_reset=true; $MEMORY_ENVS
+#            replaces the env counts);
 #   growth   issue 6: 15 timed iterations at 4096 envs, the memory held after each (no growth over
 #            a long run);
 #   modules  issue 4: the modules with and without torch.compile;
@@ -52,7 +53,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     eager) item train_4096_eager 150 7 $tt $EAGER ;;
     update) eval "item update_4096 ${UPDATE_TIMEOUT:-450} 60 python3 benchmarks/update_throughput.py ${VARIANTS:+--variants $VARIANTS}" ;;
     fast) item train_fast "${FAST_TIMEOUT:-450}" 30 $tt --num-envs ${FAST_ENVS:-4096 8192 16384} --minibatch-envs 256 $FAST ;;
-    memory) item train_8192_16384 "${MEMORY_TIMEOUT:-400}" 9 $tt --num-envs 8192 16384 --minibatch-envs 256 $EXTRA ;;
+    memory) item train_8192_16384 "${MEMORY_TIMEOUT:-400}" 9 $tt --num-envs ${MEMORY_ENVS:-8192 16384} --minibatch-envs 256 $EXTRA ;;
     growth) item train_growth 260 9 python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 15 ;;
     modules) item modules_compile 70 14 python3 benchmarks/modules_throughput.py --device cuda --num-envs 4096 --iters 5 --compile ;;
     amp)
