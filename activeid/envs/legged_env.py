@@ -74,7 +74,9 @@ class EnvOptions:
             next steps while the GPU runs this one. As without it, the step's ``"next"`` holds the
             terminal observation (the env puts it back where TorchRL's native auto-reset leaves
             NaN, also the floating-point entries of transforms) and the next root the reset one,
-            with ``is_init`` set. The data equal those of TorchRL's resets but, on CUDA, for the
+            with ``is_init`` set (through ``step_and_maybe_reset`` and ``rollout``: a bare
+            ``step`` has already reset, and its ``"next"`` holds the reset observation in done
+            rows). The data equal those of TorchRL's resets but, on CUDA, for the
             device generator's draws: pool resets then draw at every step, not only at steps
             where an env is done. Pays on CUDA with a pool; on the CPU it only adds copies.
     """
@@ -613,6 +615,7 @@ class LeggedEnv(EnvBase):
         ``out`` (in place); ``out``'s terminal observation entries are kept for
         :meth:`_post_step_mdp_hooks`. Full-batch ``torch.where``: no host read with a pool (on
         the CPU, where reading the flags costs nothing, a step without a done env skips it)."""
+        self._terminal = None
         if self.device.type == "cpu" and not done.any():  # a free check on the CPU
             return
         # A new structure over the same tensors: out's nested entries are replaced below.
@@ -620,10 +623,9 @@ class LeggedEnv(EnvBase):
         self._reset_rows(done)
         zeros = torch.zeros(self.num_envs, 1, dtype=torch.int64, device=self.device)
         fresh = self._observe(zeros, zeros).exclude(*self.constant_keys)
-        cond = done.view(-1, 1)
         out.update(
             fresh.apply(
-                lambda new, old: torch.where(cond.view(-1, *([1] * (new.dim() - 1))), new, old),
+                lambda new, old: torch.where(done.view(-1, *([1] * (new.dim() - 1))), new, old),
                 self._terminal.select(*fresh.keys(True, True)),
             )
         )
