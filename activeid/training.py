@@ -532,7 +532,7 @@ class ActiveIdTrainer:
         """One epoch's minibatches from the permutation ``perm`` of the env rows: their row index
         and joint layout (:meth:`minibatch_step`). Chunks of ``perm`` (layout None) or, with
         ``loss.robot_groups`` and robots of different joint counts, :func:`robot_minibatches`."""
-        robots = [(b.rows, b.model.num_joints) for b in self.base_env.blocks]
+        robots = self.base_env.robot_rows
         if not self.cfg.loss.robot_groups or len({j for _, j in robots}) < 2:
             return [(idx, None) for idx in perm.chunk(groups)]
         return robot_minibatches(perm, robots, groups)

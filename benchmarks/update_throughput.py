@@ -204,8 +204,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     collector.reward(batch)
     batch = collector.update_batch(batch)
     groups = min(cfg.loss.num_minibatches, batch.shape[0])
-    robots = [(b.rows, b.model.num_joints) for b in env.blocks]
-    minibatches = _minibatches(batch, robots, groups, args.warmup + args.steps, cfg.seed)
+    minibatches = _minibatches(batch, env.robot_rows, groups, args.warmup + args.steps, cfg.seed)
     first, layout = minibatches[0]
     print(
         f"minibatch: {first.shape[0]} env sequences x {batch.shape[1]} steps "

@@ -140,13 +140,15 @@ class LeggedEnv(EnvBase):
 
     batch_locked = True
     #: Entries whose tensor is the same env buffer at every step and is never modified in place
-    #: (consumers may store them once per rollout instead of once per step).
-    constant_keys: tuple = (
-        keys.JOINT_MASK,
-        keys.NOMINAL_JOINT_DESCRIPTION,
-        keys.NOMINAL_GENERAL_DESCRIPTION,
-        keys.ROBOT_ID,
-    )
+    #: (consumers may store them once per rollout instead of once per step), and the attribute
+    #: names of those buffers.
+    _CONSTANT_BUFFERS: dict = {
+        keys.JOINT_MASK: "joint_mask",
+        keys.NOMINAL_JOINT_DESCRIPTION: "nominal_joint_desc",
+        keys.NOMINAL_GENERAL_DESCRIPTION: "nominal_general_desc",
+        keys.ROBOT_ID: "robot_id",
+    }
+    constant_keys: tuple = tuple(_CONSTANT_BUFFERS)
     #: Entries whose ``"next"`` value equals the root value of the same step: they change only at
     #: resets, which act after the step's ``"next"`` is built (the embodiment's targets and ground
     #: truth). A rollout may store them once for both sides.
@@ -206,6 +208,9 @@ class LeggedEnv(EnvBase):
         self._pool_writers: dict[int, Callable[..., tuple[torch.Tensor, torch.Tensor]]] = {}
         self.max_episode_steps = round(cfg.episode_length_s / CONTROL_DT)
         self.robot_names = tuple(b.model.name for b in self.blocks)
+        #: Per robot, its env rows and joint count (what :func:`activeid.training.robot_minibatches`
+        #: stratifies by).
+        self.robot_rows = tuple((b.rows, b.model.num_joints) for b in self.blocks)
         self._init_buffers()
         self._make_specs()
         self._set_seed(seed)
@@ -603,12 +608,7 @@ class LeggedEnv(EnvBase):
 
     def _constant_buffers(self) -> dict:
         """The :attr:`constant_keys` entries and the env buffers they hold."""
-        return {
-            keys.JOINT_MASK: self.joint_mask,
-            keys.NOMINAL_JOINT_DESCRIPTION: self.nominal_joint_desc,
-            keys.NOMINAL_GENERAL_DESCRIPTION: self.nominal_general_desc,
-            keys.ROBOT_ID: self.robot_id,
-        }
+        return {key: getattr(self, name) for key, name in self._CONSTANT_BUFFERS.items()}
 
     def _auto_reset(self, out: TensorDictBase, done: torch.Tensor) -> None:
         """Reset the ``done`` rows now (``auto_reset``) and write their reset observation into

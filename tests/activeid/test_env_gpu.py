@@ -14,17 +14,15 @@ pytestmark = [
 ]
 
 
+def _cuda_env(**options: object) -> object:
+    """A warp env of go2 + g1 on CUDA, 8 envs, with the given env options."""
+    return make_env(backend="warp", device="cuda", robots=("go2", "g1"), num_envs=8, **options)
+
+
 @pytest.mark.parametrize("pool_size", [0, 16])
 def test_env_on_cuda_rollout_is_finite_and_resets(pool_size: int) -> None:
     """A multi-robot warp env on CUDA steps, resets (fresh or from the pool) and stays finite."""
-    env = make_env(
-        backend="warp",
-        device="cuda",
-        robots=("go2", "g1"),
-        num_envs=8,
-        pool_size=pool_size,
-        episode_length_s=0.2,
-    )
+    env = _cuda_env(pool_size=pool_size, episode_length_s=0.2)
     td = env.rollout(25, break_when_any_done=False)
     assert td.device.type == "cuda"
     assert torch.isfinite(td["next", "obs", "joint_state"]).all()
@@ -56,11 +54,7 @@ def test_graph_resets_match_eager_resets() -> None:
     from tensordict.nn import CudaGraphModule
 
     envs = [
-        make_env(
-            backend="warp",
-            device="cuda",
-            robots=("go2", "g1"),
-            num_envs=8,
+        _cuda_env(
             pool_size=16,
             episode_length_s=0.1,  # 5-step episodes: a pool reset every few steps
             init_joint_noise=0.05,
@@ -91,16 +85,9 @@ def test_graph_resets_match_eager_resets() -> None:
 
 
 def _graphed_pool_env(pool_size: int, auto_reset: bool) -> object:
-    """go2 + g1, 8 envs on CUDA, 5-step episodes, graphed pool resets."""
-    return make_env(
-        backend="warp",
-        device="cuda",
-        robots=("go2", "g1"),
-        num_envs=8,
-        pool_size=pool_size,
-        episode_length_s=0.1,
-        graph_resets=True,
-        auto_reset=auto_reset,
+    """5-step episodes, graphed pool resets."""
+    return _cuda_env(
+        pool_size=pool_size, episode_length_s=0.1, graph_resets=True, auto_reset=auto_reset
     )
 
 

@@ -84,8 +84,7 @@ def test_graph_step_by_robot_groups_matches_the_padded_eager_step() -> None:
         "identifier.recurrent_backend=scan", "update_cudagraph=true", "loss.robot_groups=true"
     )
     batch = _update_batch(eager)
-    robots = [(b.rows, b.model.num_joints) for b in eager.base_env.blocks]
-    cuts = robot_minibatches(torch.arange(8, device=batch.device), robots, 2) * 3
+    cuts = robot_minibatches(torch.arange(8, device=batch.device), eager.base_env.robot_rows, 2) * 3
     assert all(layout == cuts[0][1] for _, layout in cuts) and len(cuts[0][1]) == 4
     loss_eager = torch.stack(
         [eager.minibatch_step(select_rows(batch, i))["loss_identification"] for i, _ in cuts]
