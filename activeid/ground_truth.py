@@ -62,6 +62,27 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     )
 
 
+def matrix_to_xyzw(rot: torch.Tensor) -> torch.Tensor:
+    """Unit quaternions ``(..., 4)`` in Pinocchio order ``x y z w`` of rotation matrices
+    ``(..., 3, 3)`` (Shepperd's method: each row uses the largest of the four diagonal
+    combinations, so no division is ill-conditioned)."""
+    r = rot.reshape(*rot.shape[:-2], 9)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = r.unbind(-1)
+    # Row k of `cand` is 4 q q_k (order x y z w) for the k-th choice of the pivot component.
+    cand = torch.stack(
+        [
+            torch.stack([1 + r00 - r11 - r22, r01 + r10, r02 + r20, r21 - r12], -1),
+            torch.stack([r01 + r10, 1 - r00 + r11 - r22, r12 + r21, r02 - r20], -1),
+            torch.stack([r02 + r20, r12 + r21, 1 - r00 - r11 + r22, r10 - r01], -1),
+            torch.stack([r21 - r12, r02 - r20, r10 - r01, 1 + r00 + r11 + r22], -1),
+        ],
+        -2,
+    )
+    pivot = cand.diagonal(dim1=-2, dim2=-1).argmax(-1)
+    q = cand.gather(-2, pivot[..., None, None].expand(*pivot.shape, 1, 4))[..., 0, :]
+    return q / q.norm(dim=-1, keepdim=True)
+
+
 def mujoco_to_pinocchio_qpos(qpos: np.ndarray) -> np.ndarray:
     """MuJoCo free-base ``qpos`` (quaternion ``w x y z``) -> Pinocchio ``q`` (``x y z w``)."""
     q = np.array(qpos, dtype=np.float64)
@@ -173,8 +194,9 @@ class GroundTruth:
         )
         joint_params.index_add_(1, torch.from_numpy(self.body_joint), body_params)
         return {
-            "place_r": torch.stack(place_r, 1).numpy(),
-            "place_p": torch.stack(place_p, 1).numpy(),
+            "placement": torch.cat(
+                [torch.stack(place_p, 1), matrix_to_xyzw(torch.stack(place_r, 1))], -1
+            ).numpy(),
             "params": joint_params.numpy(),
             "frame_r": fr.numpy(),
             "frame_p": fp.numpy(),
@@ -191,11 +213,12 @@ class GroundTruth:
         pin, model, data = self.pin, self.model, self.data
         n, nj = sample.batch_size[0], self.robot.num_joints
         f = self._frames(sample)
-        place_r, place_p, params = f["place_r"], f["place_p"], f["params"]
-        placements, inertias, from_params = (
+        placement, params = f["placement"], f["params"]
+        placements, inertias, from_params, to_se3 = (
             model.jointPlacements,
             model.inertias,
             pin.Inertia.FromDynamicParameters,
+            pin.XYZQUATToSE3,
         )
         q_nom = sample.nominal_position.numpy()
         q = pin.neutral(model)
@@ -207,7 +230,7 @@ class GroundTruth:
         for i in range(n):
             inertias[1] = from_params(params[i, 1])
             for k in range(nj):
-                placements[k + 2] = pin.SE3(place_r[i, k], place_p[i, k])
+                placements[k + 2] = to_se3(placement[i, k])
                 inertias[k + 2] = from_params(params[i, k + 2])
             q[7:] = q_nom[i]
             pin.ccrba(model, data, q, zero_v)  # runs the forward kinematics too
@@ -242,5 +265,7 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     vx[..., 0, 1], vx[..., 0, 2] = -v[..., 2], v[..., 1]
     vx[..., 1, 0], vx[..., 1, 2] = v[..., 2], -v[..., 0]
     vx[..., 2, 0], vx[..., 2, 1] = -v[..., 1], v[..., 0]
-    # Rodrigues in the form R = I + [v] + [v]^2 / (1 + c); sampled tilts are far from 180 degrees.
-    return np.eye(3) + vx + (vx @ vx) / (1.0 + c)[..., None, None]
+    # Rodrigues in the form R = I + [v] + [v]^2 / (1 + c), with [v]^2 = v v^T - |v|^2 I; sampled
+    # tilts are far from 180 degrees.
+    vv = v[..., :, None] * v[..., None, :] - (v * v).sum(-1)[..., None, None] * np.eye(3)
+    return np.eye(3) + vx + vv / (1.0 + c)[..., None, None]

@@ -32,6 +32,7 @@ pin = pytest.importorskip("pinocchio")
 
 from activeid.ground_truth import (  # noqa: E402
     GroundTruth,
+    matrix_to_xyzw,
     mujoco_to_pinocchio_qpos,
     mujoco_to_pinocchio_qvel,
     quat_to_matrix,
@@ -183,6 +184,24 @@ def test_quat_to_matrix_matches_mujoco() -> None:
         expected = np.zeros(9)
         mujoco.mju_quat2Mat(expected, q)
         np.testing.assert_allclose(quat_to_matrix(q), expected.reshape(3, 3), atol=1e-15)
+
+
+def test_matrix_to_xyzw_matches_mujoco_for_every_pivot() -> None:
+    """matrix_to_xyzw gives MuJoCo's ``mju_mat2Quat`` (reordered to x y z w, up to sign) for
+    random rotations and for half turns about each axis and the diagonal, where each of the
+    four pivots is the only well-conditioned one."""
+    rng = np.random.default_rng(0)
+    quats = list(rng.normal(size=(64, 4)))
+    quats += [np.array(q, dtype=float) for q in np.eye(4)] + [np.array([0.0, 1, 1, 1])]
+    quats = [q / np.linalg.norm(q) for q in quats]
+    rot = np.stack([quat_to_matrix(q) for q in quats])
+    got = matrix_to_xyzw(torch.from_numpy(rot)).numpy()
+    for q_wxyz, r, q in zip(quats, rot, got, strict=True):
+        expected = np.zeros(4)
+        mujoco.mju_mat2Quat(expected, r.reshape(9))
+        expected = expected[[1, 2, 3, 0]] * np.sign(np.dot(expected, q_wxyz))
+        np.testing.assert_allclose(q * np.sign(np.dot(q, expected)), expected, atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(q), 1.0, atol=1e-14)
 
 
 # --- descriptions ---------------------------------------------------------------------------------
