@@ -5,7 +5,8 @@
 #   warm     first on a fresh machine: compiles warp's kernels for the four robots (64 worlds,
 #            a few steps) into ~/.cache/warp, so that later items time work, not compilation;
 #   gru      issue 6: the identifier's GRU alone, backend pad / scan / triton, eager and CUDA graph,
-#            with the first call's seconds (triton compiles and autotunes on first use);
+#            with the first call's seconds (triton compiles and autotunes on first use;
+#            $GRU_BACKENDS, if set, names the backends: GRU_BACKENDS="pad scan");
 #   split    issue 6: a paper-scale iteration at 4096 envs, its time split, then a torch.profiler
 #            table of one such iteration (the table comes back even if the profile is cut short);
 #   base     issue 6: the split of a paper-scale iteration at 4096 envs, without the profile
@@ -13,6 +14,8 @@
 #   eager    issue 6: the same with every CUDA graph off (the baseline the graphs are measured by);
 #   update   issue 6: one minibatch step of the update, variant against variant (update_throughput.py;
 #            $VARIANTS, if set, names them: VARIANTS='"" "amp=true"');
+#   uprofile issue 6: a torch.profiler table of the update's minibatch step launched eagerly (scan GRU,
+#            the same kernels as the graph step), sorted by device time: where its GPU time goes;
 #   fast     issue 6: the iteration with the recipe's warp defaults plus the CUDA-graph rollout
 #            policy, at $FAST_ENVS envs (default 4096 8192 16384; minibatches of 256 envs), with
 #            the split and peak memory;
@@ -47,13 +50,14 @@ eb="python3 benchmarks/env_throughput.py --backend warp --device cuda --steps 40
 for it in ${@:-warm gru split base eager update fast envgraph modules amp env memory tests}; do
   case "$it" in
     warm) item warm 240 8 $eb --robots go2 anymal_c g1 t1 --num-envs 64 --steps 5 --warmup 2 ;;
-    gru) item gru 200 40 python3 benchmarks/gru_backends.py ;;
+    gru) item gru "${GRU_TIMEOUT:-200}" 40 python3 benchmarks/gru_backends.py ${GRU_BACKENDS:+--backends $GRU_BACKENDS} ;;
     split) item train_4096 330 70 $tt --profile ;;
     base) item train_4096_base 150 7 $tt ;;
     eager) item train_4096_eager 150 7 $tt $EAGER ;;
     update) eval "item update_4096 ${UPDATE_TIMEOUT:-450} 60 python3 benchmarks/update_throughput.py ${VARIANTS:+--variants $VARIANTS}" ;;
     fast) item train_fast "${FAST_TIMEOUT:-450}" 30 $tt --num-envs ${FAST_ENVS:-4096 8192 16384} --minibatch-envs 256 $FAST ;;
     memory) item train_8192_16384 "${MEMORY_TIMEOUT:-400}" 9 $tt --num-envs ${MEMORY_ENVS:-8192 16384} --minibatch-envs 256 ${EXTRA:-} ;;
+    uprofile) item update_profile "${UPROFILE_TIMEOUT:-200}" 45 python3 benchmarks/update_throughput.py --variants "update_cudagraph=false identifier.recurrent_backend=scan" --steps 4 --warmup 3 --profile ;;
     growth) item train_growth 260 9 python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 15 ;;
     modules) item modules_compile 70 14 python3 benchmarks/modules_throughput.py --device cuda --num-envs 4096 --iters 5 --compile ;;
     amp)
@@ -68,7 +72,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
       echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
-    *) echo "unknown item: $it (warm gru split base eager update fast envgraph autoreset base_auto fast_auto modules amp env memory growth tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset base_auto fast_auto modules amp env memory growth tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"
