@@ -112,13 +112,19 @@ class MujocoCpuBackend:
         mjmodel: The compiled nominal scene; each env gets its own copy.
         num_envs: Number of envs N.
         device: Torch device of the tensors it returns (the simulation itself runs on the CPU).
+        deterministic: Accepted for the backends' common options: CPU MuJoCo steps
+            deterministically whatever its value.
     """
 
     #: Every constant ``mj_setConst`` derives that this engine reads (see the contract).
     derived_fields: tuple[str, ...] = (*DERIVED_FIELDS, *CPU_DERIVED_FIELDS)
 
     def __init__(
-        self, mjmodel: mujoco.MjModel, num_envs: int, device: str | torch.device = "cpu"
+        self,
+        mjmodel: mujoco.MjModel,
+        num_envs: int,
+        device: str | torch.device = "cpu",
+        deterministic: bool = True,
     ) -> None:
         self.num_envs = num_envs
         self.device = torch.device(device)

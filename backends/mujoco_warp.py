@@ -144,6 +144,10 @@ class MujocoWarpBackend:
         warn_overflow: Let mujoco_warp print overflow warnings from its kernels (off by default:
             it would print the routine solver-iteration cap every step).
         naconmax: Total contact pool of all worlds; overrides ``nconmax`` when given.
+        deterministic: Bitwise run-to-run reproducible stepping (mujoco_warp's
+            ``opt.deterministic``, every ``DeterminismType``: contacts sorted after the
+            narrowphase, canonical constraint rows, order-invariant reductions); slower. Off, the
+            contact order and float atomics vary between runs on CUDA.
 
     Attributes:
         num_envs: ``N``.
@@ -177,6 +181,7 @@ class MujocoWarpBackend:
         batched_fields: Sequence[str] = RANDOMIZED_FIELDS,
         warn_overflow: bool = False,
         naconmax: int | None = None,
+        deterministic: bool = False,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -211,6 +216,7 @@ class MujocoWarpBackend:
         self.naconmax = int(self.data.naconmax)
         # Kernels specialize on this bitmask: set it once, before anything compiles.
         self.model.opt.warn_overflow = int(mjw.OverflowType.ALL) if warn_overflow else 0
+        self.model.opt.deterministic = bool(deterministic)
 
         self._graph_enabled = False
         if self._is_cuda:

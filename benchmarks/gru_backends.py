@@ -72,7 +72,9 @@ def forward_backward(gru: GRUModule) -> Callable[[TensorDict], torch.Tensor]:
 
     def step(td: TensorDict) -> torch.Tensor:
         with set_recurrent_mode(True):
-            out = gru(td)["out"]
+            # A new structure over the inputs: the module writes its outputs (which require
+            # grad) into it, not into ``td``, whose entries a graph replay copies.
+            out = gru(td.select(*gru.in_keys))["out"]
         out.square().mean().backward()
         return out.detach()
 

@@ -79,6 +79,11 @@ class EnvOptions:
             rows). The data equal those of TorchRL's resets but, on CUDA, for the
             device generator's draws: pool resets then draw at every step, not only at steps
             where an env is done. Pays on CUDA with a pool; on the CPU it only adds copies.
+        deterministic_physics: MuJoCo-Warp: the same actions give bitwise the same states from
+            run to run (mujoco_warp's ``opt.deterministic``: stable contact order, constraint
+            rows and reductions; slower). Without it, contact order and floating-point atomics
+            vary between runs on CUDA, and trajectories with contacts drift apart after a few
+            steps. CPU MuJoCo is deterministic either way.
     """
 
     num_envs: int = 4
@@ -90,6 +95,7 @@ class EnvOptions:
     pool_refresh: int = 0
     graph_resets: bool = False
     auto_reset: bool = False
+    deterministic_physics: bool = False
 
 
 @dataclass
@@ -191,7 +197,12 @@ class LeggedEnv(EnvBase):
         start = 0
         for name, count in zip(robots, counts, strict=True):
             model = load_robot_model(get_robot(name))
-            sim = backend_cls(model.mjmodel, count, device=self.device, **(backend_options or {}))
+            sim = backend_cls(
+                model.mjmodel,
+                count,
+                device=self.device,
+                **{"deterministic": cfg.deterministic_physics, **(backend_options or {})},
+            )
             self.blocks.append(
                 _RobotBlock(
                     model,

@@ -84,20 +84,26 @@ def test_graph_resets_match_eager_resets() -> None:
     torch.testing.assert_close(states[1], states[0], atol=1e-4, rtol=0)
 
 
-def _graphed_pool_env(pool_size: int, auto_reset: bool) -> object:
+def _graphed_pool_env(pool_size: int, auto_reset: bool, **options: object) -> object:
     """5-step episodes, graphed pool resets."""
     return _cuda_env(
-        pool_size=pool_size, episode_length_s=0.1, graph_resets=True, auto_reset=auto_reset
+        pool_size=pool_size,
+        episode_length_s=0.1,
+        graph_resets=True,
+        auto_reset=auto_reset,
+        **options,
     )
 
 
 def test_auto_reset_on_cuda_gives_the_data_of_torchrl_resets() -> None:
     """On CUDA with graphed pool resets, an env that resets itself (auto_reset) yields the steps
     of TorchRL's resets (a 1-entry pool and no joint noise, so the draws at steps without a reset
-    do not matter)."""
+    do not matter; deterministic physics, since contact order otherwise varies from run to
+    run)."""
     runs = []
     for auto_reset in (False, True):
-        env = _graphed_pool_env(pool_size=1, auto_reset=auto_reset)
+        env = _graphed_pool_env(pool_size=1, auto_reset=auto_reset, deterministic_physics=True)
+        assert all(b.backend.model.opt.deterministic for b in env.blocks)
         gen = torch.Generator().manual_seed(0)
         td, steps = env.reset(), []
         for _ in range(12):
@@ -108,7 +114,9 @@ def test_auto_reset_on_cuda_gives_the_data_of_torchrl_resets() -> None:
     plain, auto = runs
     assert plain["next", "done"].any()
     for key in plain.keys(True, True):
-        torch.testing.assert_close(auto.get(key), plain.get(key), atol=1e-5, rtol=0, msg=str(key))
+        torch.testing.assert_close(
+            auto.get(key), plain.get(key), atol=1e-6, rtol=0, msg=lambda m, k=key: f"{k}: {m}"
+        )
 
 
 def test_auto_reset_step_makes_no_host_synchronization() -> None:

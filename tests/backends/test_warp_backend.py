@@ -354,6 +354,27 @@ def test_cuda_graph_replay_matches_eager(
 
 
 @pytest.mark.gpu
+def test_deterministic_stepping_repeats_bitwise(
+    make_warp_backend: Callable[..., Any], go2_standing: Any
+) -> None:
+    """On CUDA with ``deterministic=True``, two backends given the same falls (dropped from 0.3 m
+    above the standing pose, random targets: many contacts) reach bitwise the same states."""
+    runs = [make_warp_backend(N, deterministic=True) for _ in range(2)]
+    if not runs[0].device.type == "cuda":
+        pytest.skip("needs --warp-device cuda")
+    gen = torch.Generator().manual_seed(0)
+    ctrls = [torch.rand(N, runs[0].nu, generator=gen) * 2 - 1 for _ in range(20)]
+    for b in runs:
+        assert b.model.opt.deterministic
+        qpos, ctrl = _standing(b, go2_standing)
+        qpos[:, 2] += 0.3
+        b.reset(torch.ones(N, dtype=torch.bool, device=b.device), qpos, b.qvel.double() * 0)
+        for c in ctrls:
+            b.step(ctrl + c.to(b.device), SUBSTEPS)
+    assert torch.equal(runs[0].qpos, runs[1].qpos) and torch.equal(runs[0].qvel, runs[1].qvel)
+
+
+@pytest.mark.gpu
 def test_step_joins_a_torch_cuda_graph(
     make_warp_backend: Callable[..., Any], go2_standing: Any
 ) -> None:

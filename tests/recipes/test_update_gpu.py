@@ -78,10 +78,15 @@ def test_graph_update_steps_match_eager_steps_and_read_the_lr(gru: str) -> None:
 
 def test_graph_step_by_robot_groups_matches_the_padded_eager_step() -> None:
     """The captured step with loss.robot_groups (each robot's rows on its own joints, static
-    slices in the graph) gives the padded eager step's losses and parameters."""
-    eager = _trainer("identifier.recurrent_backend=scan")
+    slices in the graph) gives the padded eager step's losses and parameters (in full fp32: with
+    TF32 the two layouts' products round differently, and Adam turns that into 1e-3 relative
+    differences of parameters whose gradients are near zero)."""
+    eager = _trainer("identifier.recurrent_backend=scan", "tf32=false")
     graph = _trainer(
-        "identifier.recurrent_backend=scan", "update_cudagraph=true", "loss.robot_groups=true"
+        "identifier.recurrent_backend=scan",
+        "update_cudagraph=true",
+        "loss.robot_groups=true",
+        "tf32=false",
     )
     batch = _update_batch(eager)
     cuts = robot_minibatches(torch.arange(8, device=batch.device), eager.base_env.robot_rows, 2) * 3
@@ -107,7 +112,9 @@ def test_graph_rollout_policy_matches_the_eager_policy() -> None:
     trainer = _trainer("cudagraph_policy=true")
     assert trainer.rollout_policy is not trainer.policy
     td = trainer.carry
-    with set_exploration_type(ExplorationType.RANDOM):
+    # As in the rollout, without autograd: an input that requires grad (the eager policy's GRU
+    # state, carried into the next step) makes the graph module refuse it.
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
         for _ in range(6):  # three eager warm-up calls, the capture, replays
             graphed = trainer._run_rollout_policy(td.clone())
             eager = trainer.policy(td.clone())
