@@ -15,6 +15,10 @@ env:
   pool_size: 4096
   pool_refresh: 256
   graph_resets: true
+  # The env resets its done rows inside the step (TorchRL's native auto-reset), so nothing reads
+  # the done flags on the host and the host queues steps while the GPU runs: env steps/s +11 %
+  # (go2) / +39 % (g1), rollout +3 % (H100, 4096 envs; env/train_throughput_h100_2026-12-14).
+  auto_reset: true
 policy:
   num_slots: 64
   core_hidden: [512, 256, 128]

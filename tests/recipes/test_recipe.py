@@ -142,6 +142,7 @@ def test_load_cfg_merges_backend_overlay_and_cli() -> None:
         and cfg.collector.rollout_steps == 128
         and cfg.loss.num_minibatches == 16
         and cfg.env.pool_size == 4096
+        and cfg.env.auto_reset
     )
     assert cfg.loss.clip_epsilon == 0.2 and cfg.device == "cpu"
     assert load_cfg(CONFIG, []).backend == "mujoco"
