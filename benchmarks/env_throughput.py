@@ -373,6 +373,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="compare TorchRL's resets after the step (0) with the env resetting done envs inside "
         "the step (1; env option auto_reset: no host read of the done flags)",
     )
+    p.add_argument(
+        "--deterministic-physics",
+        nargs="+",
+        type=int,
+        default=[0],
+        choices=(0, 1),
+        help="compare MuJoCo-Warp's default stepping (0) with its bitwise run-to-run "
+        "reproducible mode (1; env option deterministic_physics)",
+    )
     args = p.parse_args(argv)
 
     if args.torch_threads > 0:
@@ -389,15 +398,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows: list[Row] = []
     rollout_rows: list[tuple[str, int, float, float]] = []
     cases = [
-        (r, n, p, g, a)
+        (r, n, p, g, a, d)
         for r in args.robots
         for n in args.num_envs
         for p in args.pool_size
         for g in args.graph_resets
         for a in args.auto_reset
+        for d in args.deterministic_physics
         if not (g and p == 0)
     ]
-    for robot, n, pool, graph, auto in cases:
+    for robot, n, pool, graph, auto, det in cases:
         env = make_env(
             backend=args.backend,
             robots=(robot,),
@@ -408,6 +418,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             pool_size=pool,
             graph_resets=bool(graph),
             auto_reset=bool(auto),
+            deterministic_physics=bool(det),
         )
         if args.profile and not rows:
             print(f"\n### cProfile: {robot}, {n} envs, {args.steps} steps (by own time)\n")
@@ -422,14 +433,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         ratio = float(np.median([e / r for (e, _), r in pairs]))
         share = physics_share(env, args.steps, warmup)
         label = robot if pool == 0 else f"{robot}+pool{pool}" + ("+graph" if graph else "")
-        label += "+auto_reset" if auto else ""
+        label += ("+auto_reset" if auto else "") + ("+deterministic" if det else "")
         rows.append(Row(label, n, env_sps, raw_sps, resets, ratio, share))
         if args.backend == "mujoco" and not args.no_rollout:
             rollout_rows.append(
                 (robot, n, *bench_cpu_rollout(env, args.steps, args.nthread, args.repeats))
             )
         print(
-            f"  {robot} N={n} pool={pool} graph={graph} auto_reset={auto}: "
+            f"  {robot} N={n} pool={pool} graph={graph} auto_reset={auto} deterministic={det}: "
             f"env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s",
             flush=True,
         )

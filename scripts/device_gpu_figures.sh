@@ -29,6 +29,9 @@
 #   envgraph issue 3: go2 and g1 at 4096 worlds, pool resets eager against CUDA-graph replays;
 #   autoreset issue 3: go2 and g1 at 4096 worlds (graphed pool resets), TorchRL's resets against
 #            the env resetting itself (env.auto_reset: no host read of the done flags);
+#   determinism issue 3: go2 and g1 at 4096 worlds (the warp defaults), MuJoCo-Warp's default
+#            stepping against its bitwise reproducible mode (env.deterministic_physics; compiles
+#            its own kernel variants on first use);
 #   base_auto issue 6: the paper-scale iteration at 4096 envs with env.auto_reset=true (as base);
 #   fast_auto issue 6: the same with the rollout policy replayed as a CUDA graph too;
 #   env      issue 3: env vs physics with the embodiment pool, 4096 / 8192 / 16384 worlds per robot;
@@ -41,6 +44,14 @@
 # seconds) into $OUT/timeline.txt; an item past its limit is stopped with SIGABRT, and its file
 # ends with the Python stacks of where it was. Keep the sum of the limits under the call's limit.
 # Then, in the next call, scripts/device_train_eval.sh (issue 5).
+# Seconds measured on an H100 (eighth session, warp cache restored, item after item on one machine):
+# install 34, warm 23, autoreset 37, base 75, base_auto 74, fast_auto 74, tests 90, gru (pad scan) 22,
+# uprofile 53. Queue for the next machine (most informative first), e.g. one call after the install:
+#   TESTS_TIMEOUT=150 VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan"
+#   "update_cudagraph=true identifier.recurrent_backend=scan loss.robot_groups=true"
+#   "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' UPDATE_TIMEOUT=300 \
+#   bash scripts/device_gpu_figures.sh warm tests update
+# then: GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism memory savecache
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
@@ -64,6 +75,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
       item train_4096_amp 70 7 $tt amp=true
       item train_4096_amp_graph 70 7 $tt amp=true cudagraph_policy=true ;;
     autoreset) item env_auto_reset 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 0 1 ;;
+    determinism) item env_deterministic 240 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --deterministic-physics 0 1 ;;
     base_auto) item train_4096_auto 150 7 $tt env.auto_reset=true ;;
     fast_auto) item train_4096_auto_graph_policy 150 7 $tt env.auto_reset=true cudagraph_policy=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
@@ -72,7 +84,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
       echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
-    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset base_auto fast_auto modules amp env memory growth tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism base_auto fast_auto modules amp env memory growth tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"
