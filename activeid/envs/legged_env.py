@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
@@ -127,10 +128,34 @@ class _RobotBlock:
     qpos_index: torch.Tensor = field(init=False)
     dof_index: torch.Tensor = field(init=False)
 
+    #: Columns of ``[qpos, qvel, actuator_force, 0]`` that form the env's state row
+    #: ``[root (7), root velocity (6), q, qd, tau (J_max each)]``; padded joints read the zero.
+    state_index: torch.Tensor = field(init=False)
+    #: The zero column those padded joints read (the backend's dtype and device).
+    zero_column: torch.Tensor = field(init=False)
+
     def __post_init__(self) -> None:
         device = self.backend.device
         self.qpos_index = torch.as_tensor(self.model.qpos_adr, dtype=torch.long, device=device)
         self.dof_index = torch.as_tensor(self.model.dof_adr, dtype=torch.long, device=device)
+
+    def set_state_index(self, max_joints: int) -> None:
+        """Build :attr:`state_index` for the env's ``max_joints``."""
+        sim = self.backend
+        nq, nv, nu = sim.nq, sim.nv, sim.nu
+        pad = [nq + nv + nu] * (max_joints - self.model.num_joints)
+        columns = [
+            *range(7),
+            *range(nq, nq + 6),
+            *self.model.qpos_adr,
+            *pad,
+            *(nq + a for a in self.model.dof_adr),
+            *pad,
+            *range(nq + nv, nq + nv + nu),
+            *pad,
+        ]
+        self.state_index = torch.tensor(columns, dtype=torch.long, device=sim.device)
+        self.zero_column = sim.qpos.new_zeros(sim.num_envs, 1)
 
 
 class LeggedEnv(EnvBase):
@@ -214,6 +239,8 @@ class LeggedEnv(EnvBase):
             )
             start += count
         self.max_joints = max(b.model.num_joints for b in self.blocks)
+        for b in self.blocks:
+            b.set_state_index(self.max_joints)
         self._side_streams: list[torch.cuda.Stream] | None = None
         #: Per robot block: the device part of its pool reset (a CUDA graph with graph_resets).
         self._pool_writers: dict[int, Callable[..., tuple[torch.Tensor, torch.Tensor]]] = {}
@@ -564,25 +591,25 @@ class LeggedEnv(EnvBase):
                 b.pool.load_state_dict(p)
 
     # ------------------------------------------------------------------------------------ step
-    def _gather_state(
-        self,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Padded state over all robots: root ``(N, 7)``, root velocity ``(N, 6)``, joint
-        positions, velocities and torques ``(N, J)``, in float32 on the env device."""
-        n, j, dev = self.num_envs, self.max_joints, self.device
-        root = torch.zeros(n, 7, device=dev)
-        root_vel = torch.zeros(n, 6, device=dev)
-        q = torch.zeros(n, j, device=dev)
-        qd = torch.zeros(n, j, device=dev)
-        tau = torch.zeros(n, j, device=dev)
+    def _gather_state(self) -> torch.Tensor:
+        """Padded state rows over all robots, ``(N, 13 + 3 J)`` float32 on the env device:
+        ``[root (7), root velocity (6), joint positions, velocities, torques (J each)]``, two
+        kernels per robot (:meth:`_split_state` names the parts)."""
+        full = torch.empty(self.num_envs, 13 + 3 * self.max_joints, device=self.device)
         for b in self.blocks:
-            sim, jr = b.backend, b.model.num_joints
-            qpos, qvel = sim.qpos.to(dev, torch.float32), sim.qvel.to(dev, torch.float32)
-            root[b.rows], root_vel[b.rows] = qpos[:, :7], qvel[:, :6]
-            q[b.rows, :jr] = qpos[:, b.qpos_index.to(dev)]
-            qd[b.rows, :jr] = qvel[:, b.dof_index.to(dev)]
-            tau[b.rows, :jr] = sim.actuator_force.to(dev, torch.float32)
-        return root, root_vel, q, qd, tau
+            sim = b.backend
+            src = torch.cat([sim.qpos, sim.qvel, sim.actuator_force, b.zero_column], -1)
+            rows = src.index_select(1, b.state_index)
+            full[b.rows] = rows.to(self.device, torch.float32)
+        return full
+
+    def _split_state(
+        self, full: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Views of :meth:`_gather_state`'s rows: root ``(N, 7)``, root velocity ``(N, 6)``,
+        joint positions, velocities and torques ``(N, J)``."""
+        j = self.max_joints
+        return tuple(full.split([7, 6, j, j, j], dim=-1))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(keys.ACTION).to(self.device, torch.float32)
@@ -595,9 +622,9 @@ class LeggedEnv(EnvBase):
         self.prev_action = action
         self.step_count += 1
         overflow = torch.cat([b.backend.overflow.to(self.device) for b in self.blocks])
-        gathered = self._gather_state()
-        root, root_vel, q, qd, tau = gathered
-        state = torch.cat([root, root_vel, q, qd], dim=-1)
+        full = self._gather_state()
+        root, root_vel, q, qd, tau = self._split_state(full)
+        state = full[:, : 13 + 2 * self.max_joints]  # root, root velocity, q, qd
         exploded = ~torch.isfinite(state).all(-1) | (
             root_vel.abs().amax(-1) > self.cfg.max_joint_velocity
         )
@@ -607,7 +634,7 @@ class LeggedEnv(EnvBase):
         fell = (height < self.min_height_fraction * self.spawn_height) | (up_z < self.min_up_z)
         terminated = (fell | exploded | overflow)[:, None]
         truncated = (self.step_count >= self.max_episode_steps) & ~terminated
-        out = self._observe(exploded[:, None].long(), overflow[:, None].long(), gathered)
+        out = self._observe(exploded[:, None].long(), overflow[:, None].long(), full)
         reward = self.cfg.alive_reward * (~terminated).float()
         out.set(keys.REWARD, reward)
         out.set(keys.TERMINATED, terminated)
@@ -616,6 +643,10 @@ class LeggedEnv(EnvBase):
         if self.cfg.auto_reset:
             self._auto_reset(out, (terminated | truncated).squeeze(-1))
         return out
+
+    #: Entries of :meth:`_observe` that are copies of env buffers, which a reset writes in the
+    #: reset rows only.
+    _BUFFER_COPIES = (keys.TARGET, keys.GROUND_TRUTH, keys.STEP_COUNT)
 
     def _constant_buffers(self) -> dict:
         """The :attr:`constant_keys` entries and the env buffers they hold."""
@@ -634,12 +665,27 @@ class LeggedEnv(EnvBase):
         self._reset_rows(done)
         zeros = torch.zeros(self.num_envs, 1, dtype=torch.int64, device=self.device)
         fresh = self._observe(zeros, zeros).exclude(*self.constant_keys)
+        # Copies of env buffers (targets, ground truth, step count) already hold the new values in
+        # the reset rows only, so they are taken as they are; the rest is merged by row.
+        merged = fresh.exclude(*self._BUFFER_COPIES)
+        out.update(fresh.select(*self._BUFFER_COPIES))
         out.update(
-            fresh.apply(
+            merged.apply(
                 lambda new, old: torch.where(done.view(-1, *([1] * (new.dim() - 1))), new, old),
-                self._terminal.select(*fresh.keys(True, True)),
+                self._terminal.select(*merged.keys(True, True)),
             )
         )
+
+    def _native_autoreset_set_invalid_next_observation(
+        self, tensordict: TensorDictBase
+    ) -> dict[NestedKey, torch.Tensor]:
+        """With ``auto_reset``, stepped directly (not inside a ``TransformedEnv``): fill and copy
+        nothing. TorchRL NaN-fills the done rows of every ``"next"`` observation and keeps copies
+        of the step's values for the next root; here the step's values already hold the reset
+        observation in done rows (the next root's), and :meth:`_post_step_mdp_hooks` puts the
+        terminal observation back into ``"next"``, so the fill and the copies (two to three
+        kernels per observation entry and step) would only be undone."""
+        return {}
 
     def _post_step_mdp_hooks(
         self, tensordict: TensorDictBase, tensordict_: TensorDictBase
@@ -719,9 +765,13 @@ class LeggedEnv(EnvBase):
         return list(self._side_streams)
 
     def _observe(
-        self, nan_resets: torch.Tensor, overflow_resets: torch.Tensor, gathered: tuple | None = None
+        self,
+        nan_resets: torch.Tensor,
+        overflow_resets: torch.Tensor,
+        full_state: torch.Tensor | None = None,
     ) -> TensorDictBase:
-        root, root_vel, q, qd, tau = gathered if gathered is not None else self._gather_state()
+        full_state = self._gather_state() if full_state is None else full_state
+        root, root_vel, q, qd, tau = self._split_state(full_state)
         self._last_qd = torch.nan_to_num(qd, nan=0.0, posinf=0.0, neginf=0.0)
         js = joint_state(q, qd, tau, self.q_nominal, self.prev_action, self.nominal_max_torque)
         gs = general_state(root, root_vel)
