@@ -144,10 +144,11 @@ class MujocoWarpBackend:
         warn_overflow: Let mujoco_warp print overflow warnings from its kernels (off by default:
             it would print the routine solver-iteration cap every step).
         naconmax: Total contact pool of all worlds; overrides ``nconmax`` when given.
-        deterministic: Bitwise run-to-run reproducible stepping (mujoco_warp's
-            ``opt.deterministic``, every ``DeterminismType``: contacts sorted after the
-            narrowphase, canonical constraint rows, order-invariant reductions); slower. Off, the
-            contact order and float atomics vary between runs on CUDA.
+        deterministic: Ask for run-to-run bitwise repeatable stepping (mujoco_warp's
+            ``opt.deterministic`` with every ``DeterminismType`` bit: contact sort, canonical
+            constraint rows, order-invariant reductions); slower. mujoco_warp 4.0.0 implements
+            the reductions only (the contact sort is a stub and constraint rows keep their racy
+            order), so motion with contacts still varies between runs on CUDA.
 
     Attributes:
         num_envs: ``N``.

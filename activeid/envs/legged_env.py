@@ -80,11 +80,13 @@ class EnvOptions:
             rows). The data equal those of TorchRL's resets but, on CUDA, for the
             device generator's draws: pool resets then draw at every step, not only at steps
             where an env is done. Pays on CUDA with a pool; on the CPU it only adds copies.
-        deterministic_physics: MuJoCo-Warp: the same actions give bitwise the same states from
-            run to run (mujoco_warp's ``opt.deterministic``: stable contact order, constraint
-            rows and reductions; slower). Without it, contact order and floating-point atomics
-            vary between runs on CUDA, and trajectories with contacts drift apart after a few
-            steps. CPU MuJoCo is deterministic either way.
+        deterministic_physics: MuJoCo-Warp: ask for run-to-run bitwise repeatable stepping
+            (mujoco_warp's ``opt.deterministic``, every ``DeterminismType`` bit; slower). On CUDA
+            the contact order and floating-point atomics vary between runs, so trajectories with
+            contacts drift apart after a few steps. mujoco_warp 4.0.0 implements the atomics
+            part only (its contact sort and canonical constraint rows are marked not
+            implemented), so for now only contact-free motion repeats bit for bit. CPU MuJoCo is
+            deterministic either way.
     """
 
     num_envs: int = 4

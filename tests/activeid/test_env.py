@@ -362,11 +362,13 @@ def test_env_transformed_env_with_standard_transforms(auto_reset: bool) -> None:
     assert torch.allclose(r["next", "episode_reward"][:, -1], torch.full((2, 1), 2.0))
 
 
-def test_env_auto_reset_gives_the_data_of_torchrl_resets() -> None:
+@pytest.mark.parametrize("wrapped", [False, True])
+def test_env_auto_reset_gives_the_data_of_torchrl_resets(wrapped: bool) -> None:
     """An env that resets itself (``auto_reset``, TorchRL's native auto-reset) yields what
     TorchRL's resets do: the same steps, "next" holding the terminal observation and the next
-    root the reset one, also inside transforms; with a pool (1 entry, so the draws at steps
-    without a reset do not matter) and without (fresh samples)."""
+    root the reset one, stepped directly (where the env skips TorchRL's NaN-fill) and inside
+    transforms; with a pool (1 entry, so the draws at steps without a reset do not matter) and
+    without (fresh samples)."""
     for options in ({}, {"pool_size": 1}):
         runs = []
         for auto_reset in (False, True):
@@ -379,11 +381,13 @@ def test_env_auto_reset_gives_the_data_of_torchrl_resets() -> None:
                 auto_reset=auto_reset,
                 **options,
             )
-            env = TransformedEnv(env, Compose(InitTracker(), RewardSum()))
+            base = env
+            if wrapped:
+                env = TransformedEnv(env, Compose(InitTracker(), RewardSum()))
             td = env.reset()
-            env.base_env.step_count[0] = 2  # env 0 ends alone: partial resets
+            base.step_count[0] = 2  # env 0 ends alone: partial resets
             steps, roots = [], []
-            for a in _actions(env.base_env, 12):
+            for a in _actions(base, 12):
                 td.set(keys.ACTION, a)
                 step, td = env.step_and_maybe_reset(td)
                 steps.append(step)
@@ -396,8 +400,9 @@ def test_env_auto_reset_gives_the_data_of_torchrl_resets() -> None:
             assert set(a.keys(True, True)) == set(b.keys(True, True))
             for key in a.keys(True, True):
                 assert torch.equal(a.get(key), b.get(key)), (options, key)
-        assert auto_roots[keys.IS_INIT][0, 2] and not auto_roots[keys.IS_INIT][1:, 2].any()
-        assert auto["next", "episode_reward"][0, 2].item() == 3.0  # a transform's, at a reset
+        if wrapped:
+            assert auto_roots[keys.IS_INIT][0, 2] and not auto_roots[keys.IS_INIT][1:, 2].any()
+            assert auto["next", "episode_reward"][0, 2].item() == 3.0  # a transform's, at a reset
 
 
 @pytest.mark.parametrize("auto_reset", [False, True])

@@ -97,26 +97,30 @@ def _graphed_pool_env(pool_size: int, auto_reset: bool, **options: object) -> ob
 
 def test_auto_reset_on_cuda_gives_the_data_of_torchrl_resets() -> None:
     """On CUDA with graphed pool resets, an env that resets itself (auto_reset) yields the steps
-    of TorchRL's resets (a 1-entry pool and no joint noise, so the draws at steps without a reset
-    do not matter; deterministic physics, since contact order otherwise varies from run to
-    run)."""
-    runs = []
-    for auto_reset in (False, True):
-        env = _graphed_pool_env(pool_size=1, auto_reset=auto_reset, deterministic_physics=True)
-        assert all(b.backend.model.opt.deterministic for b in env.blocks)
-        gen = torch.Generator().manual_seed(0)
-        td, steps = env.reset(), []
-        for _ in range(12):
-            td["action"] = (torch.rand(8, env.max_joints, generator=gen) * 2 - 1).to(env.device)
-            step, td = env.step_and_maybe_reset(td)
-            steps.append(step.cpu())
-        runs.append(torch.stack(steps, 1))
-    plain, auto = runs
-    assert plain["next", "done"].any()
-    for key in plain.keys(True, True):
-        torch.testing.assert_close(
-            auto.get(key), plain.get(key), atol=1e-6, rtol=0, msg=lambda m, k=key: f"{k}: {m}"
-        )
+    and next roots of TorchRL's resets. MuJoCo-Warp's CUDA stepping does not repeat bit for bit
+    (contact order varies), so the two envs run in lockstep: before each step the auto_reset env
+    takes the other's whole state (get_state / set_state: buffers, generators, simulators, pools),
+    and one step's reordering stays far below the tolerance, which a wrong reset (a row of the
+    other observation, a NaN) would not."""
+    plain = _graphed_pool_env(pool_size=1, auto_reset=False)
+    auto = _graphed_pool_env(pool_size=1, auto_reset=True)
+    gen = torch.Generator().manual_seed(0)
+    td_plain, td_auto = plain.reset(), auto.reset()
+    resets = 0
+    for _ in range(12):
+        auto.set_state(plain.get_state())
+        action = (torch.rand(8, plain.max_joints, generator=gen) * 2 - 1).to(plain.device)
+        td_plain["action"], td_auto["action"] = action, action.clone()
+        step_plain, td_plain = plain.step_and_maybe_reset(td_plain)
+        step_auto, td_auto = auto.step_and_maybe_reset(td_auto)
+        resets += int(step_plain["next", "done"].sum())
+        for want, got in ((step_plain, step_auto), (td_plain, td_auto)):
+            assert set(got.keys(True, True)) == set(want.keys(True, True))
+            for key in want.keys(True, True):
+                torch.testing.assert_close(
+                    got.get(key), want.get(key), atol=1e-3, rtol=0, msg=lambda m, k=key: f"{k}: {m}"
+                )
+    assert resets > 0
 
 
 def test_auto_reset_step_makes_no_host_synchronization() -> None:
