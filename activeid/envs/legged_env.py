@@ -125,11 +125,9 @@ class _RobotBlock:
     backend: object
     rows: slice
     pool: EmbodimentPool | None = None
-    #: The robot's hinge ``qpos`` / ``qvel`` addresses on the env device (built once: a host ->
+    #: The robot's hinge ``qpos`` addresses on the backend's device (built once: a host ->
     #: device copy inside the step would wait for the GPU queue).
     qpos_index: torch.Tensor = field(init=False)
-    dof_index: torch.Tensor = field(init=False)
-
     #: Columns of ``[qpos, qvel, actuator_force, 0]`` that form the env's state row
     #: ``[root (7), root velocity (6), q, qd, tau (J_max each)]``; padded joints read the zero.
     state_index: torch.Tensor = field(init=False)
@@ -139,7 +137,6 @@ class _RobotBlock:
     def __post_init__(self) -> None:
         device = self.backend.device
         self.qpos_index = torch.as_tensor(self.model.qpos_adr, dtype=torch.long, device=device)
-        self.dof_index = torch.as_tensor(self.model.dof_adr, dtype=torch.long, device=device)
 
     def set_state_index(self, max_joints: int) -> None:
         """Build :attr:`state_index` for the env's ``max_joints``."""
