@@ -355,33 +355,16 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="embodiment pool sizes to compare (0: fresh sampling at every reset; N>0: resets draw "
         "from a device-resident pool of N pre-sampled embodiments)",
     )
-    p.add_argument(
-        "--graph-resets",
-        nargs="+",
-        type=int,
-        default=[0],
-        choices=(0, 1),
-        help="compare the pool reset eager (0) and replayed as a CUDA graph (1; env option "
-        "graph_resets; CUDA with a pool only)",
-    )
-    p.add_argument(
-        "--auto-reset",
-        nargs="+",
-        type=int,
-        default=[0],
-        choices=(0, 1),
-        help="compare TorchRL's resets after the step (0) with the env resetting done envs inside "
-        "the step (1; env option auto_reset: no host read of the done flags)",
-    )
-    p.add_argument(
-        "--deterministic-physics",
-        nargs="+",
-        type=int,
-        default=[0],
-        choices=(0, 1),
-        help="compare MuJoCo-Warp's default stepping (0) with its bitwise run-to-run "
-        "reproducible mode (1; env option deterministic_physics)",
-    )
+    switches = {
+        "--graph-resets": "compare the pool reset eager (0) and replayed as a CUDA graph (1; env "
+        "option graph_resets; CUDA with a pool only)",
+        "--auto-reset": "compare TorchRL's resets after the step (0) with the env resetting done "
+        "envs inside the step (1; env option auto_reset: no host read of the done flags)",
+        "--deterministic-physics": "compare MuJoCo-Warp's default stepping (0) with its bitwise "
+        "run-to-run reproducible mode (1; env option deterministic_physics)",
+    }
+    for flag, text in switches.items():
+        p.add_argument(flag, nargs="+", type=int, default=[0], choices=(0, 1), help=text)
     args = p.parse_args(argv)
 
     if args.torch_threads > 0:

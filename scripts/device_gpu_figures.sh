@@ -32,8 +32,9 @@
 #   determinism issue 3: go2 and g1 at 4096 worlds (the warp defaults), MuJoCo-Warp's default
 #            stepping against its bitwise reproducible mode (env.deterministic_physics; compiles
 #            its own kernel variants on first use);
-#   base_auto issue 6: the paper-scale iteration at 4096 envs with env.auto_reset=true (as base);
-#   fast_auto issue 6: the same with the rollout policy replayed as a CUDA graph too;
+#   graph_policy issue 6: the paper-scale iteration at 4096 envs with the rollout policy replayed
+#            as a CUDA graph (as base; the eighth session ran it as `fast_auto`, and `base_auto` is
+#            `base` now that the warp defaults turn env.auto_reset on);
 #   env      issue 3: env vs physics with the embodiment pool, 4096 / 8192 / 16384 worlds per robot;
 #   tests    the GPU tests (CPU/GPU parity, graphs, masked resets), but the triton GRU ones (its
 #            first use compiles and autotunes for longer than the item may take);
@@ -45,7 +46,7 @@
 # ends with the Python stacks of where it was. Keep the sum of the limits under the call's limit.
 # Then, in the next call, scripts/device_train_eval.sh (issue 5).
 # Seconds measured on an H100 (eighth session, warp cache restored, item after item on one machine):
-# install 34, warm 23, autoreset 37, base 75, base_auto 74, fast_auto 74, tests 90, gru (pad scan) 22,
+# install 34, warm 23, autoreset 37, base 75, graph_policy (as fast_auto) 74, tests 90, gru (pad scan) 22,
 # uprofile 53. Queue for the next machine (most informative first), e.g. one call after the install:
 #   TESTS_TIMEOUT=150 VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan"
 #   "update_cudagraph=true identifier.recurrent_backend=scan loss.robot_groups=true"
@@ -76,15 +77,14 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
       item train_4096_amp_graph 70 7 $tt amp=true cudagraph_policy=true ;;
     autoreset) item env_auto_reset 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 0 1 ;;
     determinism) item env_deterministic 240 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --deterministic-physics 0 1 ;;
-    base_auto) item train_4096_auto 150 7 $tt env.auto_reset=true ;;
-    fast_auto) item train_4096_auto_graph_policy 150 7 $tt env.auto_reset=true cudagraph_policy=true ;;
+    graph_policy) item train_4096_graph_policy 150 7 $tt $FAST ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
     tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 30 python3 -P -m pytest -m gpu --warp-device cuda -q -k "not triton" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
       echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
-    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism base_auto fast_auto modules amp env memory growth tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy modules amp env memory growth tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"

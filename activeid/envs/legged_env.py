@@ -623,7 +623,7 @@ class LeggedEnv(EnvBase):
         overflow = torch.cat([b.backend.overflow.to(self.device) for b in self.blocks])
         full = self._gather_state()
         root, root_vel, q, qd, tau = self._split_state(full)
-        state = full[:, : 13 + 2 * self.max_joints]  # root, root velocity, q, qd
+        state = full[:, : -self.max_joints]  # all but the torques
         exploded = ~torch.isfinite(state).all(-1) | (
             root_vel.abs().amax(-1) > self.cfg.max_joint_velocity
         )
@@ -690,13 +690,14 @@ class LeggedEnv(EnvBase):
         self, tensordict: TensorDictBase, tensordict_: TensorDictBase
     ) -> tuple[TensorDictBase, TensorDictBase]:
         """With ``auto_reset``: put the step's terminal observation back into its ``"next"``,
-        where TorchRL's native auto-reset has NaN-filled (or zeroed) the done rows."""
+        where the done rows hold the reset observation (stepped directly) or TorchRL's NaN-fill
+        (inside a ``TransformedEnv``)."""
         if self.cfg.auto_reset:
             nxt = tensordict.get("next")
             if self._terminal is not None:
                 nxt.update(self._terminal)
                 self._terminal, self._pending_next = None, nxt
-            nxt.update(self._constant_buffers())  # TorchRL's fill made copies of them
+            nxt.update(self._constant_buffers())  # a TransformedEnv's fill made copies
         return tensordict, tensordict_
 
     def _reset_on_native_autoreset(
