@@ -362,6 +362,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         "envs inside the step (1; env option auto_reset: no host read of the done flags)",
         "--deterministic-physics": "compare MuJoCo-Warp's default stepping (0) with its bitwise "
         "run-to-run reproducible mode (1; env option deterministic_physics)",
+        "--graph-step": "compare the step launched op by op (0) with the whole step replayed as "
+        "one CUDA graph (1; env option graph_step; needs --auto-reset 1 and a pool)",
     }
     for flag, text in switches.items():
         p.add_argument(flag, nargs="+", type=int, default=[0], choices=(0, 1), help=text)
@@ -381,16 +383,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows: list[Row] = []
     rollout_rows: list[tuple[str, int, float, float]] = []
     cases = [
-        (r, n, p, g, a, d)
+        (r, n, p, g, a, d, s)
         for r in args.robots
         for n in args.num_envs
         for p in args.pool_size
         for g in args.graph_resets
         for a in args.auto_reset
         for d in args.deterministic_physics
-        if not (g and p == 0)
+        for s in args.graph_step
+        if not (g and p == 0) and not (s and (p == 0 or not a))
     ]
-    for robot, n, pool, graph, auto, det in cases:
+    for robot, n, pool, graph, auto, det, whole in cases:
         env = make_env(
             backend=args.backend,
             robots=(robot,),
@@ -402,6 +405,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             graph_resets=bool(graph),
             auto_reset=bool(auto),
             deterministic_physics=bool(det),
+            graph_step=bool(whole),
         )
         if args.profile and not rows:
             print(f"\n### cProfile: {robot}, {n} envs, {args.steps} steps (by own time)\n")
@@ -417,13 +421,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         share = physics_share(env, args.steps, warmup)
         label = robot if pool == 0 else f"{robot}+pool{pool}" + ("+graph" if graph else "")
         label += ("+auto_reset" if auto else "") + ("+deterministic" if det else "")
+        label += "+graph_step" if whole else ""
         rows.append(Row(label, n, env_sps, raw_sps, resets, ratio, share))
         if args.backend == "mujoco" and not args.no_rollout:
             rollout_rows.append(
                 (robot, n, *bench_cpu_rollout(env, args.steps, args.nthread, args.repeats))
             )
         print(
-            f"  {robot} N={n} pool={pool} graph={graph} auto_reset={auto} deterministic={det}: "
+            f"  {robot} N={n} pool={pool} graph={graph} auto_reset={auto} deterministic={det} "
+            f"graph_step={whole}: "
             f"env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s",
             flush=True,
         )

@@ -35,6 +35,10 @@
 #   graph_policy issue 6: the paper-scale iteration at 4096 envs with the rollout policy replayed
 #            as a CUDA graph (as base; the eighth session ran it as `fast_auto`, and `base_auto` is
 #            `base` now that the warp defaults turn env.auto_reset on);
+#   graphstep issue 3: go2 and g1 at 4096 worlds (graphed pool resets, auto_reset), the step
+#            launched op by op against the whole step replayed as one CUDA graph (env.graph_step);
+#   train_graph_step issue 6: the paper-scale iteration at 4096 envs with env.graph_step=true
+#            (as base);
 #   env      issue 3: env vs physics with the embodiment pool, 4096 / 8192 / 16384 worlds per robot;
 #   tests    the GPU tests (CPU/GPU parity, graphs, masked resets), but the triton GRU ones (its
 #            first use compiles and autotunes for longer than the item may take);
@@ -78,13 +82,15 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     autoreset) item env_auto_reset 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 0 1 ;;
     determinism) item env_deterministic 240 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --deterministic-physics 0 1 ;;
     graph_policy) item train_4096_graph_policy 150 7 $tt $FAST ;;
+    graphstep) item env_graph_step 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 0 1 ;;
+    train_graph_step) item train_4096_graph_step 150 7 $tt env.graph_step=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
     tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 30 python3 -P -m pytest -m gpu --warp-device cuda -q -k "not triton" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
       echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
-    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy modules amp env memory growth tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep train_graph_step modules amp env memory growth tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"

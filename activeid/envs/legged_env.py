@@ -87,6 +87,14 @@ class EnvOptions:
             part only (its contact sort and canonical constraint rows are marked not
             implemented), so for now only contact-free motion repeats bit for bit. CPU MuJoCo is
             deterministic either way.
+        graph_step: Replay the whole step (actions to torque limits and targets, physics,
+            observations, terminations, the auto-reset from the pool) as one CUDA graph
+            (:class:`~activeid.envs.graph.GraphedCall`), so that the host launches one graph
+            per step instead of some 200 kernels and the TensorDict work around them. Needs
+            ``auto_reset`` and a pool; the pool draws (entries, joint noise) are made outside the
+            graph, from the same generator, at every step. On the CPU the same step function
+            runs eagerly (what the CPU tests check). A capture that fails warns and steps
+            eagerly.
     """
 
     num_envs: int = 4
@@ -99,6 +107,7 @@ class EnvOptions:
     graph_resets: bool = False
     auto_reset: bool = False
     deterministic_physics: bool = False
+    graph_step: bool = False
 
 
 @dataclass
@@ -208,6 +217,12 @@ class LeggedEnv(EnvBase):
             raise ValueError(
                 f"env.num_envs={cfg.num_envs} is smaller than the number of robots ({len(robots)})"
             )
+        if cfg.graph_step and not (cfg.auto_reset and cfg.pool_size > 0):
+            raise ValueError(
+                "env.graph_step=true needs env.auto_reset=true and env.pool_size > 0 (a graphed "
+                "step resets its done envs itself, from the device pool); got "
+                f"auto_reset={cfg.auto_reset}, pool_size={cfg.pool_size}"
+            )
         super().__init__(device=torch.device(device), batch_size=torch.Size([cfg.num_envs]))
         self.cfg = cfg
         self.num_envs = cfg.num_envs
@@ -243,6 +258,9 @@ class LeggedEnv(EnvBase):
         self._side_streams: list[torch.cuda.Stream] | None = None
         #: Per robot block: the device part of its pool reset (a CUDA graph with graph_resets).
         self._pool_writers: dict[int, Callable[..., tuple[torch.Tensor, torch.Tensor]]] = {}
+        #: With graph_step: the step function, replayed as a CUDA graph on CUDA (built at the
+        #: first step).
+        self._step_graph: Callable[..., tuple[TensorDictBase, TensorDictBase]] | None = None
         self.max_episode_steps = round(cfg.episode_length_s / CONTROL_DT)
         self.robot_names = tuple(b.model.name for b in self.blocks)
         #: Per robot, its env rows and joint count (what :func:`activeid.training.robot_minibatches`
@@ -371,8 +389,9 @@ class LeggedEnv(EnvBase):
         self.rng = torch.Generator().manual_seed(seed)
         self.device_rng = torch.Generator(device=self.device).manual_seed(seed)
         if self.cfg.pool_size > 0:
-            # New pools are new tensors, which a captured pool reset would not read.
+            # New pools are new tensors, which a captured pool reset or step would not read.
             self._pool_writers.clear()
+            self._step_graph = None
             for b in self.blocks:
                 b.pool = EmbodimentPool(
                     b.model,
@@ -506,14 +525,32 @@ class LeggedEnv(EnvBase):
         bad = torch.zeros(self.num_envs, 1, dtype=torch.int64, device=self.device)
         return self._observe(bad, bad.clone())
 
-    def _reset_from_pool(self, block: _RobotBlock, mask: torch.Tensor) -> None:
-        """Give the masked rows of ``block`` (``mask``: ``(n_r,)`` bool) pool embodiments and put
-        them at their nominal pose: full-batch gathers and ``torch.where``, no host sync (one
-        CUDA-graph replay with ``graph_resets``)."""
+    def _pool_draw(self, block: _RobotBlock) -> tuple[torch.Tensor, torch.Tensor]:
+        """A pool reset's random draws for every row of ``block``: entry indices ``(n_r,)`` and
+        joint noise (:meth:`_joint_noise`), from the device generator."""
         pool, n_r = block.pool, block.rows.stop - block.rows.start
         index = torch.randint(pool.size, (n_r,), generator=self.device_rng, device=self.device)
         jr = block.model.num_joints
         noise = self._joint_noise(pool.entries["q_nominal"].new_empty(n_r, jr), self.device_rng)
+        return index, noise
+
+    def _reset_from_pool(
+        self,
+        block: _RobotBlock,
+        mask: torch.Tensor,
+        draw: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> None:
+        """Give the masked rows of ``block`` (``mask``: ``(n_r,)`` bool) pool embodiments and put
+        them at their nominal pose: full-batch gathers and ``torch.where``, no host sync (one
+        CUDA-graph replay with ``graph_resets``). ``draw``: :meth:`_pool_draw`'s values, made
+        beforehand by a caller that is itself being captured (``graph_step``); None: drawn
+        here."""
+        if draw is not None:
+            index, noise = draw
+            qpos, qvel = self._write_pool_rows(block, mask, index, noise)
+            block.backend.reset(mask.to(block.backend.device), qpos, qvel)
+            return
+        index, noise = self._pool_draw(block)
         write = self._pool_writers.get(id(block))
         if write is None:
             write = functools.partial(self._write_pool_rows, block)
@@ -549,10 +586,13 @@ class LeggedEnv(EnvBase):
             block, None, e["q_nominal"], e["jnt_range"], e["spawn_height"], noise
         )
 
-    def _reset_rows(self, mask: torch.Tensor) -> None:
-        for b in self.blocks:
+    def _reset_rows(
+        self, mask: torch.Tensor, draws: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None
+    ) -> None:
+        """Reset the ``mask`` rows; ``draws``: per robot, the :meth:`_pool_draw` to use."""
+        for k, b in enumerate(self.blocks):
             if b.pool is not None:
-                self._reset_from_pool(b, mask[b.rows])
+                self._reset_from_pool(b, mask[b.rows], None if draws is None else draws[k])
             else:
                 self._resample(b, mask[b.rows].nonzero().flatten().cpu())
         self.prev_action.masked_fill_(mask[:, None], 0.0)
@@ -612,13 +652,46 @@ class LeggedEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(keys.ACTION).to(self.device, torch.float32)
+        if not self.cfg.graph_step:
+            out, self._terminal = self._advance(action)
+            return out
+        if self._step_graph is None:
+            self._step_graph = self._graphable_step
+            if self.device.type == "cuda":
+                from activeid.envs.graph import GraphedCall
+
+                self._step_graph = GraphedCall(self._graphable_step, name="the env step")
+        draws = [t for b in self.blocks for t in self._pool_draw(b)]
+        out, self._terminal = self._step_graph(action, *draws)
+        out.update(self._constant_buffers())
+        return out
+
+    def _graphable_step(
+        self, action: torch.Tensor, *draws: torch.Tensor
+    ) -> tuple[TensorDictBase, TensorDictBase]:
+        """:meth:`_advance` with every robot's pool draws given (``index, noise`` per robot, in
+        order), its outputs without the constant entries (env buffers, which a graph's cloned
+        outputs would not be): the step ``graph_step`` replays."""
+        pairs = list(zip(draws[0::2], draws[1::2], strict=True))
+        out, terminal = self._advance(action, pairs)
+        return out.exclude(*self.constant_keys), terminal.exclude(*self.constant_keys)
+
+    def _advance(
+        self,
+        action: torch.Tensor,
+        draws: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    ) -> tuple[TensorDictBase, TensorDictBase | None]:
+        """The step's work on the device: physics, observation, terminations and (``auto_reset``)
+        the resets of the done envs, with ``draws`` (per robot, see :meth:`_reset_rows`) or
+        drawing itself. Env buffers are only updated in place (what a CUDA-graph replay needs).
+        Returns the step's output and :meth:`_auto_reset`'s terminal observation."""
         action = torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0).clamp(-1.0, 1.0)
         action = torch.where(self.joint_mask, action, torch.zeros_like(action))
         target = joint_targets(action, self.q_nominal, self.action_scale)
         # Joint velocities at the start of the step: the ones the last observation was built from.
         limits = torque_speed_limits(self._last_qd, self.max_torque, self.max_velocity)
         self.step_physics(target, limits)
-        self.prev_action = action
+        self.prev_action.copy_(action)
         self.step_count += 1
         overflow = torch.cat([b.backend.overflow.to(self.device) for b in self.blocks])
         full = self._gather_state()
@@ -639,9 +712,10 @@ class LeggedEnv(EnvBase):
         out.set(keys.TERMINATED, terminated)
         out.set(keys.TRUNCATED, truncated)
         out.set(keys.DONE, terminated | truncated)
+        terminal = None
         if self.cfg.auto_reset:
-            self._auto_reset(out, (terminated | truncated).squeeze(-1))
-        return out
+            terminal = self._auto_reset(out, (terminated | truncated).squeeze(-1), draws)
+        return out, terminal
 
     #: Entries of :meth:`_observe` that are copies of env buffers, which a reset writes in the
     #: reset rows only.
@@ -651,17 +725,22 @@ class LeggedEnv(EnvBase):
         """The :attr:`constant_keys` entries and the env buffers they hold."""
         return {key: getattr(self, name) for key, name in self._CONSTANT_BUFFERS.items()}
 
-    def _auto_reset(self, out: TensorDictBase, done: torch.Tensor) -> None:
-        """Reset the ``done`` rows now (``auto_reset``) and write their reset observation into
-        ``out`` (in place); ``out``'s terminal observation entries are kept for
-        :meth:`_post_step_mdp_hooks`. Full-batch ``torch.where``: no host read with a pool (on
-        the CPU, where reading the flags costs nothing, a step without a done env skips it)."""
-        self._terminal = None
-        if self.device.type == "cpu" and not done.any():  # a free check on the CPU
-            return
+    def _auto_reset(
+        self,
+        out: TensorDictBase,
+        done: torch.Tensor,
+        draws: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    ) -> TensorDictBase | None:
+        """Reset the ``done`` rows now (``auto_reset``; pool ``draws`` as in :meth:`_reset_rows`)
+        and write their reset observation into ``out`` (in place). Returns ``out``'s terminal
+        observation entries (for :meth:`_post_step_mdp_hooks`), or None when nothing was reset.
+        Full-batch ``torch.where``: no host read with a pool (on the CPU, where reading the flags
+        costs nothing, a step without a done env and without given draws skips it)."""
+        if draws is None and self.device.type == "cpu" and not done.any():
+            return None
         # A new structure over the same tensors: out's nested entries are replaced below.
-        self._terminal = out.select(*self.observation_spec.keys()).clone(recurse=False)
-        self._reset_rows(done)
+        terminal = out.select(*self.observation_spec.keys()).clone(recurse=False)
+        self._reset_rows(done, draws)
         zeros = torch.zeros(self.num_envs, 1, dtype=torch.int64, device=self.device)
         fresh = self._observe(zeros, zeros).exclude(*self.constant_keys)
         # Copies of env buffers (targets, ground truth, step count) already hold the new values in
@@ -671,9 +750,10 @@ class LeggedEnv(EnvBase):
         out.update(
             merged.apply(
                 lambda new, old: torch.where(done.view(-1, *([1] * (new.dim() - 1))), new, old),
-                self._terminal.select(*merged.keys(True, True)),
+                terminal.select(*merged.keys(True, True)),
             )
         )
+        return terminal
 
     def _native_autoreset_set_invalid_next_observation(
         self, tensordict: TensorDictBase
@@ -772,7 +852,7 @@ class LeggedEnv(EnvBase):
     ) -> TensorDictBase:
         full_state = self._gather_state() if full_state is None else full_state
         root, root_vel, q, qd, tau = self._split_state(full_state)
-        self._last_qd = torch.nan_to_num(qd, nan=0.0, posinf=0.0, neginf=0.0)
+        torch.nan_to_num(qd, nan=0.0, posinf=0.0, neginf=0.0, out=self._last_qd)
         js = joint_state(q, qd, tau, self.q_nominal, self.prev_action, self.nominal_max_torque)
         gs = general_state(root, root_vel)
         js = torch.where(self.joint_mask[..., None], js, torch.zeros_like(js))

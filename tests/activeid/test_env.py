@@ -405,6 +405,88 @@ def test_env_auto_reset_gives_the_data_of_torchrl_resets(wrapped: bool) -> None:
             assert auto["next", "episode_reward"][0, 2].item() == 3.0  # a transform's, at a reset
 
 
+def _staggered_pool_run(env: LeggedEnv, steps: int) -> tuple[TensorDictBase, TensorDictBase]:
+    """``steps`` random-action steps of a pool env with 2-step episodes, started half a
+    period apart (env rows alternate), so that some envs are reset at every step; returns the
+    stacked steps and next roots."""
+    td = env.reset()
+    env.step_count[::2] = 1
+    out, roots = [], []
+    for a in _actions(env, steps):
+        td.set(keys.ACTION, a)
+        step, td = env.step_and_maybe_reset(td)
+        out.append(step)
+        roots.append(td.exclude(keys.ACTION))
+    return torch.stack(out, 1), torch.stack(roots, 1)
+
+
+def test_env_graph_step_function_gives_the_auto_reset_steps() -> None:
+    """The step function that ``graph_step`` replays as a CUDA graph (on the CPU: run eagerly,
+    its pool draws made before it at every step) gives the auto_reset step's data bit for bit,
+    the same pool entries and joint noise included; the constant entries stay the env buffers."""
+    runs = []
+    for graph_step in (False, True):
+        env = _make(
+            4,
+            robots=("go2", "g1"),
+            episode_length_s=0.04,
+            init_joint_noise=0.05,
+            pool_size=16,
+            auto_reset=True,
+            graph_step=graph_step,
+        )
+        runs.append((env, *_staggered_pool_run(env, 6)))
+    (_, eager, eager_roots), (env, graphed, graphed_roots) = runs
+    assert eager["next", keys.DONE].any(0).all()  # every step resets some envs
+    for a, b in ((eager, graphed), (eager_roots, graphed_roots)):
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        for key in a.keys(True, True):
+            assert torch.equal(a.get(key), b.get(key)), key
+    td = env.reset()
+    td.set(keys.ACTION, torch.zeros(4, env.max_joints))
+    step, _ = env.step_and_maybe_reset(td)
+    assert step["next", keys.JOINT_MASK] is env.joint_mask
+
+
+def test_env_graph_step_updates_its_buffers_in_place() -> None:
+    """A CUDA graph reads and writes the tensors it was captured with, so the step that
+    ``graph_step`` replays must never rebind an env or backend tensor: after steps with resets,
+    every tensor attribute is the same object as before, and the values did change."""
+    env = _make(
+        2,
+        episode_length_s=0.04,
+        pool_size=4,
+        auto_reset=True,
+        graph_step=True,
+        init_joint_noise=0.1,
+    )
+    holders = [env, *env.blocks, *(b.backend for b in env.blocks)]
+
+    def tensors() -> dict:
+        return {
+            (id(h), name): value
+            for h in holders
+            for name, value in vars(h).items()
+            if isinstance(value, torch.Tensor)
+        }
+
+    before = tensors()
+    snapshot = {k: v.clone() for k, v in before.items()}
+    _staggered_pool_run(env, 5)
+    after = tensors()
+    assert after.keys() == before.keys()
+    assert all(after[k] is before[k] for k in before)
+    assert not torch.equal(env.prev_action, snapshot[(id(env), "prev_action")])
+    assert not torch.equal(env._last_qd, snapshot[(id(env), "_last_qd")])
+
+
+def test_env_graph_step_needs_auto_reset_and_a_pool() -> None:
+    """``graph_step`` without auto_reset or without a pool is refused with what it needs."""
+    for options in ({"pool_size": 4}, {"auto_reset": True}):
+        with pytest.raises(ValueError, match="auto_reset=true and env.pool_size > 0"):
+            _make(2, graph_step=True, **options)
+
+
 @pytest.mark.parametrize("auto_reset", [False, True])
 def test_env_collector_random_policy(auto_reset: bool) -> None:
     """A TorchRL Collector with a random policy yields 2 full batches."""

@@ -95,39 +95,47 @@ def _graphed_pool_env(pool_size: int, auto_reset: bool, **options: object) -> ob
     )
 
 
-def test_auto_reset_on_cuda_gives_the_data_of_torchrl_resets() -> None:
-    """On CUDA with graphed pool resets, an env that resets itself (auto_reset) yields the steps
-    and next roots of TorchRL's resets. MuJoCo-Warp's CUDA stepping does not repeat bit for bit
-    (contact order varies), so the two envs run in lockstep: before each step the auto_reset env
-    takes the other's whole state (get_state / set_state: buffers, generators, simulators, pools),
-    and one step's reordering stays far below the tolerance, which a wrong reset (a row of the
-    other observation, a NaN) would not."""
-    plain = _graphed_pool_env(pool_size=1, auto_reset=False)
-    auto = _graphed_pool_env(pool_size=1, auto_reset=True)
+def _run_in_lockstep(reference: object, other: object, steps: int = 12) -> tuple[object, int]:
+    """Step two envs with the same random actions, ``other`` taking ``reference``'s whole state
+    (get_state / set_state: buffers, generators, simulators, pools) before each step, and assert
+    that their steps and next roots agree to 1e-3. MuJoCo-Warp's CUDA stepping does not repeat
+    bit for bit (contact order varies), so only one step's reordering separates them, which stays
+    far below the tolerance; a wrong reset (a row of the other observation, a NaN) would not.
+    Returns ``other``'s last next root and the number of envs that ended."""
     gen = torch.Generator().manual_seed(0)
-    td_plain, td_auto = plain.reset(), auto.reset()
+    td_ref, td_other = reference.reset(), other.reset()
     resets = 0
-    for _ in range(12):
-        auto.set_state(plain.get_state())
-        action = (torch.rand(8, plain.max_joints, generator=gen) * 2 - 1).to(plain.device)
-        td_plain["action"], td_auto["action"] = action, action.clone()
-        step_plain, td_plain = plain.step_and_maybe_reset(td_plain)
-        step_auto, td_auto = auto.step_and_maybe_reset(td_auto)
-        resets += int(step_plain["next", "done"].sum())
-        for want, got in ((step_plain, step_auto), (td_plain, td_auto)):
+    for _ in range(steps):
+        other.set_state(reference.get_state())
+        action = (torch.rand(8, reference.max_joints, generator=gen) * 2 - 1).to(reference.device)
+        td_ref["action"], td_other["action"] = action, action.clone()
+        step_ref, td_ref = reference.step_and_maybe_reset(td_ref)
+        step_other, td_other = other.step_and_maybe_reset(td_other)
+        resets += int(step_ref["next", "done"].sum())
+        for want, got in ((step_ref, step_other), (td_ref, td_other)):
             assert set(got.keys(True, True)) == set(want.keys(True, True))
             for key in want.keys(True, True):
                 torch.testing.assert_close(
                     got.get(key), want.get(key), atol=1e-3, rtol=0, msg=lambda m, k=key: f"{k}: {m}"
                 )
+    return td_other, resets
+
+
+def test_auto_reset_on_cuda_gives_the_data_of_torchrl_resets() -> None:
+    """On CUDA with graphed pool resets, an env that resets itself (auto_reset) yields the steps
+    and next roots of TorchRL's resets (the two run in lockstep)."""
+    plain = _graphed_pool_env(pool_size=1, auto_reset=False)
+    auto = _graphed_pool_env(pool_size=1, auto_reset=True)
+    _, resets = _run_in_lockstep(plain, auto)
     assert resets > 0
 
 
-def test_auto_reset_step_makes_no_host_synchronization() -> None:
-    """With a pool, graphed pool resets and auto_reset, ``step_and_maybe_reset`` never waits for
-    the GPU (torch's sync debug mode raises on any synchronizing call), also at steps where envs
-    are reset."""
-    env = _graphed_pool_env(pool_size=4, auto_reset=True)
+@pytest.mark.parametrize("graph_step", [False, True])
+def test_auto_reset_step_makes_no_host_synchronization(graph_step: bool) -> None:
+    """With a pool, graphed pool resets and auto_reset (and with the whole step replayed as one
+    graph), ``step_and_maybe_reset`` never waits for the GPU (torch's sync debug mode raises on
+    any synchronizing call), also at steps where envs are reset."""
+    env = _graphed_pool_env(pool_size=4, auto_reset=True, graph_step=graph_step)
     td = env.reset()
     action = torch.zeros(8, env.max_joints, device=env.device)
     for _ in range(6):  # warm-up: graph captures synchronize
@@ -142,3 +150,50 @@ def test_auto_reset_step_makes_no_host_synchronization() -> None:
     finally:
         torch.cuda.set_sync_debug_mode("default")
     assert env.step_count.max().item() <= 5
+
+
+def test_graph_step_gives_the_eager_auto_reset_step() -> None:
+    """The whole step replayed as one CUDA graph (graph_step) gives the eager auto_reset step's
+    data: outputs, next roots, the pool entries and joint noise of its resets (the two run in
+    lockstep); the capture succeeded and the constant entries are still the env buffers."""
+    from activeid.envs.graph import GraphedCall
+
+    eager = _graphed_pool_env(pool_size=16, auto_reset=True, init_joint_noise=0.05)
+    graphed = _graphed_pool_env(
+        pool_size=16, auto_reset=True, init_joint_noise=0.05, graph_step=True
+    )
+    td_graph, resets = _run_in_lockstep(eager, graphed)
+    assert resets > 0
+    call = graphed._step_graph
+    assert isinstance(call, GraphedCall) and call.graph is not None and not call.eager
+    assert td_graph["obs", "joint_mask"] is graphed.joint_mask
+
+
+def test_graphed_call_does_the_work_once_per_call() -> None:
+    """GraphedCall: warm-up calls, the capturing call and replays each do the function's work
+    exactly once, and outputs stay valid after the next call; a function that cannot be captured
+    (it reads a value on the host) warns once and then runs eagerly, again once per call."""
+    from activeid.envs.graph import GraphedCall
+
+    count = torch.zeros((), device="cuda")
+
+    def bump(step: torch.Tensor) -> tuple[torch.Tensor]:
+        count.add_(step)
+        return (count * 1,)
+
+    call = GraphedCall(bump, warmup=2)
+    outs = [call(torch.tensor(1.0, device="cuda"))[0] for _ in range(5)]
+    assert call.graph is not None
+    assert [o.item() for o in outs] == [1.0, 2.0, 3.0, 4.0, 5.0]
+
+    def bump_and_read(step: torch.Tensor) -> tuple[torch.Tensor]:
+        count.add_(step)
+        if count.item() < 0:  # a host read: not capturable
+            count.zero_()
+        return (count * 1,)
+
+    count.zero_()
+    failing = GraphedCall(bump_and_read, warmup=1)
+    with pytest.warns(UserWarning, match="running it eagerly"):
+        outs = [failing(torch.tensor(1.0, device="cuda"))[0] for _ in range(4)]
+    assert failing.eager and [o.item() for o in outs] == [1.0, 2.0, 3.0, 4.0]

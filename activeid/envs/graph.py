@@ -1,0 +1,100 @@
+"""`GraphedCall`: a function of fixed-shape tensors replayed as one CUDA graph, each call doing the
+function's work exactly once (what an env step needs: a step must never run twice)."""
+
+from __future__ import annotations
+
+import gc
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+
+
+class GraphedCall:
+    """Call ``fn(*tensors)`` as one CUDA-graph replay instead of its hundreds of kernel launches.
+
+    The first ``warmup`` calls run ``fn`` eagerly on a side stream (lazy initialisation: kernel
+    modules, library handles, allocator pools). The next call captures ``fn`` over static copies
+    of its arguments, executing nothing, then replays the graph once; later calls copy their
+    arguments into the static ones and replay. So every call does ``fn``'s work exactly once,
+    also the capturing one. If the capture fails, that call and all later ones run ``fn``
+    eagerly, with a warning. (``tensordict.nn.CudaGraphModule`` runs the capturing call's work
+    eagerly *and then* records it, so a failed capture there has already done the work once.)
+
+    ``fn`` must keep its state in tensors it updates in place (rebinding an attribute to a new
+    tensor would leave the graph reading the old one), must not synchronize with the host, and
+    must return a sequence of tensors or tensor collections of fixed shapes. They are returned
+    cloned, so they stay valid after the next call overwrites the graph's own outputs.
+
+    Args:
+        fn: The function to replay; its first argument's device is the graph's.
+        warmup: Eager calls before the capture.
+        name: What ``fn`` is, for the fallback warning.
+    """
+
+    def __init__(self, fn: Callable[..., Sequence[Any]], warmup: int = 2, name: str = "") -> None:
+        self.fn = fn
+        self.warmup = warmup
+        self.name = name or getattr(fn, "__name__", "the call")
+        self.calls = 0
+        #: True once a capture failed: ``fn`` runs eagerly from then on.
+        self.eager = False
+        self.graph: torch.cuda.CUDAGraph | None = None
+        self._static_in: list[torch.Tensor] = []
+        self._static_out: Sequence[Any] = ()
+
+    def __call__(self, *args: torch.Tensor) -> tuple[Any, ...]:
+        if self.eager:
+            return tuple(self.fn(*args))
+        if self.graph is not None:
+            self._check_shapes(args)
+            if self._static_in:
+                torch._foreach_copy_(self._static_in, list(args))
+            self.graph.replay()
+            return tuple(out.clone() for out in self._static_out)
+        self.calls += 1
+        if self.calls <= self.warmup:
+            return self._on_side_stream(args)
+        return self._capture_and_replay(args)
+
+    def _on_side_stream(self, args: Sequence[torch.Tensor]) -> tuple[Any, ...]:
+        device = args[0].device
+        main = torch.cuda.current_stream(device)
+        side = torch.cuda.Stream(device)
+        side.wait_stream(main)
+        with torch.cuda.stream(side):
+            out = tuple(self.fn(*args))
+        main.wait_stream(side)
+        return out
+
+    def _capture_and_replay(self, args: Sequence[torch.Tensor]) -> tuple[Any, ...]:
+        static_in = [a.clone() for a in args]
+        graph = torch.cuda.CUDAGraph()
+        gc_enabled = gc.isenabled()
+        gc.disable()  # a destructor that launches work would be recorded into the capture
+        try:
+            with torch.cuda.device(args[0].device), torch.cuda.graph(graph):
+                static_out = tuple(self.fn(*static_in))
+        except Exception as err:  # noqa: BLE001 - a long run steps eagerly rather than stops
+            warnings.warn(
+                f"CUDA-graph capture of {self.name} failed ({err}); running it eagerly",
+                stacklevel=3,
+            )
+            self.eager = True
+            return tuple(self.fn(*args))
+        finally:
+            if gc_enabled:
+                gc.enable()
+        self.graph, self._static_in, self._static_out = graph, static_in, static_out
+        graph.replay()
+        return tuple(out.clone() for out in static_out)
+
+    def _check_shapes(self, args: Sequence[torch.Tensor]) -> None:
+        shapes = [tuple(a.shape) for a in args]
+        captured = [tuple(a.shape) for a in self._static_in]
+        if shapes != captured:
+            raise ValueError(
+                f"{self.name} was captured for argument shapes {captured}, got {shapes}: "
+                "a CUDA graph replays fixed shapes"
+            )
