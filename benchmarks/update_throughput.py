@@ -16,6 +16,9 @@ minibatches, after warm-up steps (compilation, autotuning, allocator):
 * peak memory of the variant's steps and the mean identification loss (same data for every
   variant, so the column shows that the variants compute the same thing).
 
+A variant with ``cudagraph_policy=true`` first collects a few steps, so that its rollout policy's
+CUDA graph exists while its update is timed, as in training.
+
     python benchmarks/update_throughput.py                                    # GPU, warp, 4096 envs
     python benchmarks/update_throughput.py --variants "" "amp=true" --profile
     python benchmarks/update_throughput.py --backend mujoco --device cpu --num-envs 16 \\
@@ -87,6 +90,11 @@ def time_variant(
     there), so that a run cut short shows which step took the time."""
     trainer = ActiveIdTrainer(load_cfg(RECIPE_CONFIG, cfg_args), env=env)
     dev = trainer.device
+    if trainer.cfg.cudagraph_policy:
+        # In training the rollout policy's graph (and its memory pool) exists while the update
+        # runs: capture it first (3 warm-up calls, then the capture), so that the variant
+        # measures the update beside it (the eighth session saw the update 20 % slower there).
+        trainer.collect(6)
     grouped = trainer.cfg.loss.robot_groups
     warm_s = []
     for sub, layout in minibatches[:warmup]:
