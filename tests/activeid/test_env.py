@@ -405,14 +405,19 @@ def test_env_auto_reset_gives_the_data_of_torchrl_resets(wrapped: bool) -> None:
             assert auto["next", "episode_reward"][0, 2].item() == 3.0  # a transform's, at a reset
 
 
-def _staggered_pool_run(env: LeggedEnv, steps: int) -> tuple[TensorDictBase, TensorDictBase]:
+def _staggered_pool_run(
+    env: LeggedEnv, steps: int, wrapped: bool = False
+) -> tuple[TensorDictBase, TensorDictBase]:
     """``steps`` random-action steps of a pool env with 2-step episodes, started half a
-    period apart (env rows alternate), so that some envs are reset at every step; returns the
-    stacked steps and next roots."""
+    period apart (env rows alternate), so that some envs are reset at every step (``wrapped``:
+    inside InitTracker and RewardSum); returns the stacked steps and next roots."""
+    base = env
+    if wrapped:
+        env = TransformedEnv(env, Compose(InitTracker(), RewardSum()))
     td = env.reset()
-    env.step_count[::2] = 1
+    base.step_count[::2] = 1
     out, roots = [], []
-    for a in _actions(env, steps):
+    for a in _actions(base, steps):
         td.set(keys.ACTION, a)
         step, td = env.step_and_maybe_reset(td)
         out.append(step)
@@ -420,10 +425,12 @@ def _staggered_pool_run(env: LeggedEnv, steps: int) -> tuple[TensorDictBase, Ten
     return torch.stack(out, 1), torch.stack(roots, 1)
 
 
-def test_env_graph_step_function_gives_the_auto_reset_steps() -> None:
+@pytest.mark.parametrize("wrapped", [False, True])
+def test_env_graph_step_function_gives_the_auto_reset_steps(wrapped: bool) -> None:
     """The step function that ``graph_step`` replays as a CUDA graph (on the CPU: run eagerly,
     its pool draws made before it at every step) gives the auto_reset step's data bit for bit,
-    the same pool entries and joint noise included; the constant entries stay the env buffers."""
+    the same pool entries and joint noise included, stepped directly and inside transforms; the
+    constant entries stay the env buffers."""
     runs = []
     for graph_step in (False, True):
         env = _make(
@@ -432,10 +439,11 @@ def test_env_graph_step_function_gives_the_auto_reset_steps() -> None:
             episode_length_s=0.04,
             init_joint_noise=0.05,
             pool_size=16,
+            alive_reward=1.0,
             auto_reset=True,
             graph_step=graph_step,
         )
-        runs.append((env, *_staggered_pool_run(env, 6)))
+        runs.append((env, *_staggered_pool_run(env, 6, wrapped)))
     (_, eager, eager_roots), (env, graphed, graphed_roots) = runs
     assert eager["next", keys.DONE].any(0).all()  # every step resets some envs
     for a, b in ((eager, graphed), (eager_roots, graphed_roots)):
