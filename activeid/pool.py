@@ -135,12 +135,28 @@ class EmbodimentPool:
         self._scratch = copy.copy(robot.mjmodel)
         self._next = 0
         first = self._make(size, generator)
-        self.entries = {
-            k: torch.empty((size, *v.shape[1:]), dtype=v.dtype, device=device)
-            for k, v in first.items()
-        }
+        # One (P, width) table per dtype, every entry a view of its columns, so that a gather is
+        # one index_select per dtype (on CUDA: one kernel instead of one per entry).
+        self._tables: dict[torch.dtype, torch.Tensor] = {}
+        self._columns: dict[str, tuple[torch.dtype, int, int, tuple[int, ...]]] = {}
+        widths: dict[torch.dtype, int] = {}
+        for k, v in first.items():
+            start = widths.get(v.dtype, 0)
+            widths[v.dtype] = start + v[0].numel()
+            self._columns[k] = (v.dtype, start, widths[v.dtype], tuple(v.shape[1:]))
+        for dtype, width in widths.items():
+            self._tables[dtype] = torch.empty(size, width, dtype=dtype, device=device)
+        #: Entry name -> ``(P, *shape)`` view of the pool's tables.
+        self.entries = self._views(self._tables, size)
         self._store(torch.arange(size, device=device), first)
         self.sampled = size
+
+    def _views(self, tables: dict[torch.dtype, torch.Tensor], rows: int) -> dict[str, torch.Tensor]:
+        """Every entry as a ``(rows, *shape)`` view of its columns in ``tables``."""
+        return {
+            k: tables[dtype][:, start:stop].view(rows, *shape)
+            for k, (dtype, start, stop, shape) in self._columns.items()
+        }
 
     def _make(self, n: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
         entries = embodiment_entries(
@@ -173,7 +189,8 @@ class EmbodimentPool:
     def gather(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
         """Entries ``index`` (``(n,)`` int64 on the pool's device), keyed as in
         :func:`embodiment_entries`."""
-        return {k: v[index] for k, v in self.entries.items()}
+        tables = {dtype: t.index_select(0, index) for dtype, t in self._tables.items()}
+        return self._views(tables, index.shape[0])
 
     def state_dict(self) -> dict[str, object]:
         """The pool's contents and refresh pointer (for exact resume)."""
