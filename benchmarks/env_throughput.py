@@ -291,6 +291,52 @@ def profile_env(env: LeggedEnv, steps: int, top: int = 25) -> str:
     return buf.getvalue()
 
 
+#: ATen operations that launch no kernel (views, metadata, allocation).
+_NO_KERNEL_OPS = frozenset(
+    "view _unsafe_view slice select split split_with_sizes expand unsqueeze squeeze t transpose "
+    "as_strided alias detach unbind permute reshape _reshape_alias lift_fresh empty new_empty "
+    "empty_strided".split()
+)
+
+
+def count_step_ops(env: LeggedEnv, steps: int) -> tuple[float, float]:
+    """Kernel-launching ATen operations per random-action ``step_and_maybe_reset`` of ``env``
+    (a ``TorchDispatchMode`` count over ``steps`` steps, after one step): all of them, and those
+    inside the step function that ``env.graph_step`` replays as one CUDA graph (0 without it).
+    Views and allocations are not counted; on CUDA each counted operation is one launch."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class _Count(TorchDispatchMode):
+        def __init__(self) -> None:
+            super().__init__()
+            self.total, self.inside, self.in_step = 0, 0, False
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # noqa: ANN001, ANN204
+            if func.__name__.split(".")[0] not in _NO_KERNEL_OPS:
+                self.total += 1
+                self.inside += self.in_step
+            return func(*args, **(kwargs or {}))
+
+    counter = _Count()
+    graphable = env._graphable_step
+
+    def marked(*args: torch.Tensor) -> tuple:
+        counter.in_step = True
+        try:
+            return graphable(*args)
+        finally:
+            counter.in_step = False
+
+    one = _random_action_loop(env)
+    one()
+    env._step_graph = marked if env.cfg.graph_step else None
+    with counter:
+        for _ in range(steps):
+            one()
+    env._step_graph = None  # the next step builds the real one again
+    return counter.total / steps, counter.inside / steps
+
+
 def _fmt(x: float) -> str:
     return f"{x:,.0f}"
 
@@ -347,6 +393,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         "with more threads than free cores, OpenMP barriers make each op milliseconds slow",
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--count-ops",
+        action="store_true",
+        help="first print the kernel-launching torch operations per step of each configuration "
+        "(all, and inside the step function that env.graph_step replays as one graph)",
+    )
     p.add_argument(
         "--pool-size",
         type=int,
@@ -407,6 +459,12 @@ def main(argv: Sequence[str] | None = None) -> None:
             deterministic_physics=bool(det),
             graph_step=bool(whole),
         )
+        if args.count_ops:
+            total, inside = count_step_ops(env, 10)
+            print(
+                f"  ops per step: {total:.0f} kernel-launching torch operations, {inside:.0f} of "
+                "them inside the step function graph_step replays"
+            )
         if args.profile and not rows:
             print(f"\n### cProfile: {robot}, {n} envs, {args.steps} steps (by own time)\n")
             print("```\n" + profile_env(env, args.steps) + "```")
