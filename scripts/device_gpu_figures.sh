@@ -41,7 +41,8 @@
 #            (as base);
 #   env      issue 3: env vs physics with the embodiment pool, 4096 / 8192 / 16384 worlds per robot;
 #   tests    the GPU tests (CPU/GPU parity, graphs, masked resets), but the triton GRU ones (its
-#            first use compiles and autotunes for longer than the item may take);
+#            first use compiles and autotunes for longer than the item may take; $TESTS_K, if set,
+#            replaces the -k selection);
 #   savecache  warp's kernel cache into $OUT as warp_cache.tgz.NN parts (15 MiB each; what comes
 #            back is at most 64 MiB together): copy them into .warp_cache/ here and carry that
 #            folder with the last wheel call, and device_prelude.sh restores them.
@@ -86,7 +87,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     train_graph_step) item train_4096_graph_step 150 7 $tt env.graph_step=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
-    tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 30 python3 -P -m pytest -m gpu --warp-device cuda -q -k "not triton" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
+    tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 30 python3 -P -m pytest -m gpu --warp-device cuda -q -k "${TESTS_K:-not triton}" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
       echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
