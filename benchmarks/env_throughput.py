@@ -138,8 +138,12 @@ def physics_share(env: LeggedEnv, steps: int, warmup: int) -> float:
     Unlike ``raw``, this physics is exactly the work the env loop asked for (the states its
     random actions and resets led to, e.g. robots lying on the floor with many contacts). Each
     backend's ``step`` is timed with CUDA synchronized around it, which serializes the robots'
-    streams and the host's launches, so this is a separate run from the env measurement.
+    streams and the host's launches, so this is a separate run from the env measurement. NaN
+    for a CUDA env with ``graph_step``: its physics runs inside the step's graph replay, where
+    it cannot be timed apart.
     """
+    if env.cfg.graph_step and env.device.type == "cuda":
+        return float("nan")
     physics = [0.0]
     wrapped = []
     for b in env.blocks:
@@ -352,7 +356,8 @@ def print_table(rows: Sequence[Row], card: str, backend: str) -> None:
     for r in rows:
         print(
             f"| {r.robot} | {r.num_envs} | {_fmt(r.env_steps_per_s)} | {_fmt(r.raw_steps_per_s)} "
-            f"| {r.ratio:.2f} | {r.physics_share:.2f} | {r.resets_per_step:.3f} |"
+            f"| {r.ratio:.2f} | {'-' if np.isnan(r.physics_share) else f'{r.physics_share:.2f}'} "
+            f"| {r.resets_per_step:.3f} |"
         )
     print()
     card_id = card.replace(" ", "")

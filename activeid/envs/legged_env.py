@@ -92,9 +92,10 @@ class EnvOptions:
             (:class:`~activeid.envs.graph.GraphedCall`), so that the host launches one graph
             per step instead of some 200 kernels and the TensorDict work around them. Needs
             ``auto_reset`` and a pool; the pool draws (entries, joint noise) are made outside the
-            graph, from the same generator, at every step. On the CPU the same step function
-            runs eagerly (what the CPU tests check). A capture that fails warns and steps
-            eagerly.
+            graph, from the same generator, at every step. In the graph the robots' simulators
+            run one after the other (not on overlapping streams). On the CPU the same step
+            function runs eagerly (what the CPU tests check). A capture that fails warns and
+            steps eagerly.
     """
 
     num_envs: int = 4
@@ -834,8 +835,17 @@ class LeggedEnv(EnvBase):
 
     def _side_streams_for_step(self) -> list[torch.cuda.Stream | None]:
         """One CUDA stream per robot, each made to wait for the current stream (CUDA with several
-        robots); otherwise ``None`` per robot (run on the current stream)."""
-        if self.device.type != "cuda" or len(self.blocks) == 1:
+        robots); otherwise ``None`` per robot (run on the current stream).
+
+        While the current stream is capturing a CUDA graph (``graph_step``), the robots run one
+        after the other on it: with side streams, the capture of a two-robot step was
+        invalidated (H100, torch 2.11, warp 1.19, ninth session), so a graphed step does not
+        overlap the robots' physics."""
+        if (
+            self.device.type != "cuda"
+            or len(self.blocks) == 1
+            or torch.cuda.is_current_stream_capturing()
+        ):
             return [None] * len(self.blocks)
         if self._side_streams is None:
             self._side_streams = [torch.cuda.Stream(self.device) for _ in self.blocks]

@@ -79,8 +79,8 @@ def test_graph_update_steps_match_eager_steps_and_read_the_lr(gru: str) -> None:
 def test_graph_step_by_robot_groups_matches_the_padded_eager_step() -> None:
     """The captured step with loss.robot_groups (each robot's rows on its own joints, static
     slices in the graph) gives the padded eager step's losses and parameters (in full fp32: with
-    TF32 the two layouts' products round differently, and Adam turns that into 1e-3 relative
-    differences of parameters whose gradients are near zero)."""
+    TF32 the two layouts' products round differently; parameters whose gradients are near zero
+    may still differ by Adam's rounding, see below)."""
     eager = _trainer("identifier.recurrent_backend=scan", "tf32=false")
     graph = _trainer(
         "identifier.recurrent_backend=scan",
@@ -99,8 +99,14 @@ def test_graph_step_by_robot_groups_matches_the_padded_eager_step() -> None:
     )
     assert graph._graph_step is not None, "the capture failed and the step fell back to eager"
     torch.testing.assert_close(loss_graph, loss_eager, rtol=1e-4, atol=1e-6)
-    for a, b in zip(eager.params, graph.params, strict=True):
-        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+    # The two layouts sum in different orders, and Adam divides each gradient by its running RMS:
+    # a parameter whose gradient is near zero can move by up to ~lr per step on rounding alone.
+    # So nearly every parameter must agree to 1e-5, and none by more than the steps' total lr (a
+    # wrong grouping would move most of them, and the losses).
+    pairs = zip(eager.params, graph.params, strict=True)
+    diff = torch.cat([(q - p).abs().flatten() for p, q in pairs])
+    assert (diff > 1e-5).float().mean() < 1e-3, f"{int((diff > 1e-5).sum())} of {diff.numel()}"
+    assert diff.max() <= eager.cfg.optim.lr * len(cuts)
 
 
 def test_graph_rollout_policy_matches_the_eager_policy() -> None:
