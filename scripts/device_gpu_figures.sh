@@ -52,12 +52,16 @@
 # Then, in the next call, scripts/device_train_eval.sh (issue 5).
 # Seconds measured on an H100 (eighth session, warp cache restored, item after item on one machine):
 # install 34, warm 23, autoreset 37, base 75, graph_policy (as fast_auto) 74, tests 90, gru (pad scan) 22,
-# uprofile 53. Queue for the next machine (most informative first), e.g. one call after the install:
-#   TESTS_TIMEOUT=150 VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan"
-#   "update_cudagraph=true identifier.recurrent_backend=scan loss.robot_groups=true"
-#   "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' UPDATE_TIMEOUT=300 \
-#   bash scripts/device_gpu_figures.sh warm tests update
-# then: GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism memory savecache
+# uprofile 53, graphstep 33 (ninth session). Queue for the next machine (most informative first):
+#   1. TESTS_TIMEOUT=150 bash scripts/device_gpu_figures.sh warm tests
+#      (the graph_step tests after the side-stream fix, the robot-groups graph test; not yet re-run)
+#   2. bash scripts/device_gpu_figures.sh base train_graph_step   (four robots: does graph_step pay?)
+#   3. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan"
+#      "update_cudagraph=true identifier.recurrent_backend=scan loss.robot_groups=true"
+#      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"
+#      "update_cudagraph=true identifier.recurrent_backend=scan cudagraph_policy=true"' \
+#      UPDATE_TIMEOUT=330 bash scripts/device_gpu_figures.sh update
+#   4. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism memory savecache
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
