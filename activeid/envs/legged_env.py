@@ -546,13 +546,12 @@ class LeggedEnv(EnvBase):
         CUDA-graph replay with ``graph_resets``). ``draw``: :meth:`_pool_draw`'s values, made
         beforehand by a caller that is itself being captured (``graph_step``); None: drawn
         here."""
-        if draw is not None:
+        if draw is not None:  # inside the step's own capture: no graph of its own
             index, noise = draw
-            qpos, qvel = self._write_pool_rows(block, mask, index, noise)
-            block.backend.reset(mask.to(block.backend.device), qpos, qvel)
-            return
-        index, noise = self._pool_draw(block)
-        write = self._pool_writers.get(id(block))
+            write = functools.partial(self._write_pool_rows, block)
+        else:
+            index, noise = self._pool_draw(block)
+            write = self._pool_writers.get(id(block))
         if write is None:
             write = functools.partial(self._write_pool_rows, block)
             if self.cfg.graph_resets and self.device.type == "cuda":
