@@ -39,6 +39,9 @@ class PhysicsBackend(Protocol):
     #: (a subset of what ``mj_setConst`` computes): what a reset from precomputed constants (the
     #: embodiment pool, ``write_fields(..., recompute=False)``) must write along with the fields.
     derived_fields: tuple[str, ...]
+    #: Whether ``write_fields(..., mask=..., recompute=False)`` is torch operations on device
+    #: tensors only (no host work): then ``torch.compile`` can trace it and a CUDA graph record it.
+    traceable_writes: bool
 
     @property
     def qpos(self) -> torch.Tensor:

@@ -118,6 +118,8 @@ class MujocoCpuBackend:
 
     #: Every constant ``mj_setConst`` derives that this engine reads (see the contract).
     derived_fields: tuple[str, ...] = (*DERIVED_FIELDS, *CPU_DERIVED_FIELDS)
+    #: Masked writes go through the host (per-env ``MjModel`` arrays).
+    traceable_writes: bool = False
 
     def __init__(
         self,

@@ -54,6 +54,7 @@ from mujoco_warp._src.io import _default_njmax
 
 from activeid.backends.base import RANDOMIZED_FIELDS
 from activeid.randomization import DERIVED_FIELDS
+from activeid.tensors import masked_write
 
 if TYPE_CHECKING:
     from activeid.backends.base import PhysicsBackend
@@ -170,6 +171,8 @@ class MujocoWarpBackend:
     #: The constants ``set_const`` derives per world (see the contract): the invweights,
     #: subtree masses and ``actuator_acc0``, and the geom bounds it recomputes from the sizes.
     derived_fields: tuple[str, ...] = (*DERIVED_FIELDS, "geom_rbound", "geom_aabb")
+    #: Masked writes are ``torch.where`` into zero-copy views of the per-world fields.
+    traceable_writes: bool = True
 
     def __init__(
         self,
@@ -404,8 +407,8 @@ class MujocoWarpBackend:
         rows = mask[:, None]
         qpos = qpos.to(device=self.device, dtype=self.dtype)
         qvel = qvel.to(device=self.device, dtype=self.dtype)
-        torch.where(rows, qpos, self._qpos, out=self._qpos)
-        torch.where(rows, qvel, self._qvel, out=self._qvel)
+        masked_write(self._qpos, rows, qpos)
+        masked_write(self._qvel, rows, qvel)
         self._actuator_force.masked_fill_(rows, 0.0)
 
     def step(self, ctrl: torch.Tensor, n_substeps: int) -> None:
@@ -537,7 +540,7 @@ class MujocoWarpBackend:
             value = value.to(device=self.device, dtype=self.dtype)
             if mask is not None:
                 m = mask.to(self.device).view(-1, *([1] * (dst.dim() - 1)))
-                torch.where(m, value, dst, out=dst)
+                masked_write(dst, m, value)
             elif env_ids is None:
                 dst.copy_(value)
             else:

@@ -36,6 +36,8 @@ Usage::
     python benchmarks/env_throughput.py --num-envs 16 64 256 --steps 100
     python benchmarks/env_throughput.py --backend warp --device cuda --num-envs 4096 8192 16384
     python benchmarks/env_throughput.py --robots go2 --num-envs 64 --profile  # cProfile the env
+    python benchmarks/env_throughput.py --backend warp --robots go2 --num-envs 4096 \\
+        --pool-size 4096 --auto-reset 1 --graph-step 1 --kernel-profile  # where device time goes
 """
 
 from __future__ import annotations
@@ -52,7 +54,7 @@ import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from timing import card_name, sync
+from timing import card_name, print_profile, sync
 
 from activeid.envs import LeggedEnv
 from activeid.factory import make_env
@@ -399,6 +401,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--kernel-profile",
+        action="store_true",
+        help="first print a torch.profiler table of --steps env steps of each configuration "
+        "(on CUDA: the kernels with the most device time, those inside CUDA graphs included)",
+    )
+    p.add_argument(
         "--count-ops",
         action="store_true",
         help="first print the kernel-launching torch operations per step of each configuration "
@@ -421,6 +429,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         "run-to-run reproducible mode (1; env option deterministic_physics)",
         "--graph-step": "compare the step launched op by op (0) with the whole step replayed as "
         "one CUDA graph (1; env option graph_step; needs --auto-reset 1 and a pool)",
+        "--compile-step": "compare the step's tensor work eager (0) with torch.compile'd (1; env "
+        "option compile_step: inductor fuses its small kernels)",
     }
     for flag, text in switches.items():
         p.add_argument(flag, nargs="+", type=int, default=[0], choices=(0, 1), help=text)
@@ -440,7 +450,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows: list[Row] = []
     rollout_rows: list[tuple[str, int, float, float]] = []
     cases = [
-        (r, n, p, g, a, d, s)
+        (r, n, p, g, a, d, s, c)
         for r in args.robots
         for n in args.num_envs
         for p in args.pool_size
@@ -448,9 +458,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         for a in args.auto_reset
         for d in args.deterministic_physics
         for s in args.graph_step
+        for c in args.compile_step
         if not (g and p == 0) and not (s and (p == 0 or not a))
     ]
-    for robot, n, pool, graph, auto, det, whole in cases:
+    for robot, n, pool, graph, auto, det, whole, comp in cases:
         env = make_env(
             backend=args.backend,
             robots=(robot,),
@@ -463,12 +474,24 @@ def main(argv: Sequence[str] | None = None) -> None:
             auto_reset=bool(auto),
             deterministic_physics=bool(det),
             graph_step=bool(whole),
+            compile_step=bool(comp),
         )
         if args.count_ops:
             total, inside = count_step_ops(env, 10)
             print(
                 f"  ops per step: {total:.0f} kernel-launching torch operations, {inside:.0f} of "
                 "them inside the step function graph_step replays"
+            )
+        if args.kernel_profile:
+            one = _random_action_loop(env)
+            for _ in range(warmup):
+                one()
+            print_profile(
+                lambda one=one: [one() for _ in range(args.steps)],
+                device,
+                f"{robot} env steps (graph_step={whole}, compile_step={comp})",
+                calls=args.steps,
+                rows=40,
             )
         if args.profile and not rows:
             print(f"\n### cProfile: {robot}, {n} envs, {args.steps} steps (by own time)\n")
@@ -484,7 +507,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         share = physics_share(env, args.steps, warmup)
         label = robot if pool == 0 else f"{robot}+pool{pool}" + ("+graph" if graph else "")
         label += ("+auto_reset" if auto else "") + ("+deterministic" if det else "")
-        label += "+graph_step" if whole else ""
+        label += ("+graph_step" if whole else "") + ("+compile_step" if comp else "")
         rows.append(Row(label, n, env_sps, raw_sps, resets, ratio, share))
         if args.backend == "mujoco" and not args.no_rollout:
             rollout_rows.append(
@@ -492,7 +515,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             )
         print(
             f"  {robot} N={n} pool={pool} graph={graph} auto_reset={auto} deterministic={det} "
-            f"graph_step={whole}: "
+            f"graph_step={whole} compile_step={comp}: "
             f"env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s",
             flush=True,
         )

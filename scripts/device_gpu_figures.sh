@@ -37,6 +37,10 @@
 #            `base` now that the warp defaults turn env.auto_reset on);
 #   graphstep issue 3: go2 and g1 at 4096 worlds (graphed pool resets, auto_reset), the step
 #            launched op by op against the whole step replayed as one CUDA graph (env.graph_step);
+#   sprofile issue 3: go2 at 4096 worlds (as graphstep), a torch.profiler table of the step op by
+#            op and of the graphed step: which kernels (glue, resets, physics) take the device time;
+#   compile  issue 3: go2 and g1 at 4096 worlds, the graphed step (as graphstep) with its tensor work
+#            eager against torch.compile'd (env.compile_step: inductor fuses the small kernels);
 #   train_graph_step issue 6: the paper-scale iteration at 4096 envs with env.graph_step=true
 #            (as base);
 #   env      issue 3: env vs physics with the embodiment pool, 4096 / 8192 / 16384 worlds per robot;
@@ -88,6 +92,8 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     determinism) item env_deterministic 240 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --deterministic-physics 0 1 ;;
     graph_policy) item train_4096_graph_policy 150 7 $tt $FAST ;;
     graphstep) item env_graph_step 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 0 1 ;;
+    sprofile) item env_step_profile 200 14 $eb --robots go2 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 0 1 --kernel-profile ;;
+    compile) item env_compile_step 300 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --compile-step 0 1 --kernel-profile ;;
     train_graph_step) item train_4096_graph_step 150 7 $tt env.graph_step=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
@@ -95,7 +101,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
       echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
-    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep train_graph_step modules amp env memory growth tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step modules amp env memory growth tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"

@@ -9,6 +9,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
+from torch.utils._pytree import tree_flatten, tree_unflatten
 
 
 class GraphedCall:
@@ -25,7 +26,8 @@ class GraphedCall:
     ``fn`` must keep its state in tensors it updates in place (rebinding an attribute to a new
     tensor would leave the graph reading the old one), must not synchronize with the host, and
     must return a sequence of tensors or tensor collections of fixed shapes. They are returned
-    cloned, so they stay valid after the next call overwrites the graph's own outputs.
+    copied (:func:`copy_outputs`), so they stay valid after the next call overwrites the graph's
+    own outputs.
 
     Args:
         fn: The function to replay; its first argument's device is the graph's.
@@ -52,7 +54,7 @@ class GraphedCall:
             if self._static_in:
                 torch._foreach_copy_(self._static_in, list(args))
             self.graph.replay()
-            return tuple(out.clone() for out in self._static_out)
+            return copy_outputs(self._static_out)
         self.calls += 1
         if self.calls <= self.warmup:
             return self._on_side_stream(args)
@@ -88,7 +90,7 @@ class GraphedCall:
                 gc.enable()
         self.graph, self._static_in, self._static_out = graph, static_in, static_out
         graph.replay()
-        return tuple(out.clone() for out in static_out)
+        return copy_outputs(static_out)
 
     def _check_shapes(self, args: Sequence[torch.Tensor]) -> None:
         shapes = [tuple(a.shape) for a in args]
@@ -98,3 +100,12 @@ class GraphedCall:
                 f"{self.name} was captured for argument shapes {captured}, got {shapes}: "
                 "a CUDA graph replays fixed shapes"
             )
+
+
+def copy_outputs(outputs: Sequence[Any]) -> tuple[Any, ...]:
+    """Copies of ``outputs`` (tensors and pytree collections of them, e.g. TensorDicts), made
+    by one multi-tensor copy (a kernel per dtype on CUDA, instead of one per tensor)."""
+    leaves, spec = tree_flatten(tuple(outputs))
+    copies = [torch.empty_like(t) for t in leaves]
+    torch._foreach_copy_(copies, leaves)
+    return tree_unflatten(copies, spec)

@@ -48,6 +48,7 @@ from activeid.randomization import EmbodimentSampler, RandomizationCfg
 from activeid.robots import get_robot
 from activeid.robots.builder import CONTROL_DT, SUBSTEPS
 from activeid.robots.model import RobotModel, load_robot_model
+from activeid.tensors import masked_write
 
 
 @dataclass
@@ -96,6 +97,15 @@ class EnvOptions:
             run one after the other (not on overlapping streams). On the CPU the same step
             function runs eagerly (what the CPU tests check). A capture that fails warns and
             steps eagerly.
+        compile_step: Compile the step's tensor work between simulator calls with
+            ``torch.compile`` (:class:`~activeid.envs.compiled.CompiledOrEager`): the action to
+            targets and torque limits, the state gather, observations and terminations, each
+            robot's pool reset writes and the reset rows' observation. Inductor fuses their
+            ~150 small kernels per step into a few; with ``graph_step`` the fused kernels are what
+            the graph replays. The first step compiles (tens of seconds); a function that cannot
+            be compiled warns and runs eagerly.
+        compile_backend: The ``torch.compile`` backend of ``compile_step`` (``"inductor"``;
+            ``"aot_eager"`` traces without generating kernels: a quick check on the CPU).
     """
 
     num_envs: int = 4
@@ -109,6 +119,8 @@ class EnvOptions:
     auto_reset: bool = False
     deterministic_physics: bool = False
     graph_step: bool = False
+    compile_step: bool = False
+    compile_backend: str = "inductor"
 
 
 @dataclass
@@ -262,6 +274,8 @@ class LeggedEnv(EnvBase):
         #: With graph_step: the step function, replayed as a CUDA graph on CUDA (built at the
         #: first step).
         self._step_graph: Callable[..., tuple[TensorDictBase, TensorDictBase]] | None = None
+        #: With compile_step: the compiled step functions, by name (made at first use).
+        self._compiled_fns: dict[str, Callable] = {}
         self.max_episode_steps = round(cfg.episode_length_s / CONTROL_DT)
         self.robot_names = tuple(b.model.name for b in self.blocks)
         #: Per robot, its env rows and joint count (what :func:`activeid.training.robot_minibatches`
@@ -450,7 +464,7 @@ class LeggedEnv(EnvBase):
             else:
                 view = buf[rows, :jr] if joint_wise else buf[rows]
                 m = mask.view(-1, *([1] * (value.dim() - 1)))
-                torch.where(m, value, view, out=view)
+                masked_write(view, m, value)
 
     def _joint_noise(self, q_joint: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
         """Uniform [0, 1) draws for :meth:`_nominal_state`'s joint noise (shape of ``q_joint``);
@@ -546,14 +560,15 @@ class LeggedEnv(EnvBase):
         CUDA-graph replay with ``graph_resets``). ``draw``: :meth:`_pool_draw`'s values, made
         beforehand by a caller that is itself being captured (``graph_step``); None: drawn
         here."""
+        plain = self._pool_rows_writer(block)
         if draw is not None:  # inside the step's own capture: no graph of its own
             index, noise = draw
-            write = functools.partial(self._write_pool_rows, block)
+            write = plain
         else:
             index, noise = self._pool_draw(block)
             write = self._pool_writers.get(id(block))
         if write is None:
-            write = functools.partial(self._write_pool_rows, block)
+            write = plain
             if self.cfg.graph_resets and self.device.type == "cuda":
                 from tensordict.nn import CudaGraphModule
 
@@ -562,29 +577,55 @@ class LeggedEnv(EnvBase):
         try:
             qpos, qvel = write(mask, index, noise)
         except RuntimeError as err:
-            if isinstance(write, functools.partial):
-                raise  # the eager reset itself failed: nothing to fall back to
+            if write is plain or isinstance(write, functools.partial):
+                raise  # the reset itself failed, not a graph of it: nothing to fall back to
             warnings.warn(
                 f"CUDA-graph capture of the pool reset failed ({err}); resetting eagerly",
                 stacklevel=2,
             )
-            write = self._pool_writers[id(block)] = functools.partial(self._write_pool_rows, block)
+            write = self._pool_writers[id(block)] = plain
             qpos, qvel = write(mask, index, noise)
         block.backend.reset(mask.to(block.backend.device), qpos, qvel)
 
+    def _pool_rows_writer(self, block: _RobotBlock) -> Callable[..., tuple[torch.Tensor, ...]]:
+        """:meth:`_write_pool_rows` of ``block``. With ``compile_step`` it is compiled whole where
+        the backend's masked writes are traceable (device tensors only), otherwise only its
+        tensor part (:meth:`_pool_rows_tensors`)."""
+        name = f"pool_rows_{self.blocks.index(block)}"
+        if block.backend.traceable_writes:
+            return self._maybe_compiled(name, functools.partial(self._write_pool_rows, block))
+        tensors = self._maybe_compiled(name, functools.partial(self._pool_rows_tensors, block))
+        return functools.partial(self._write_pool_rows, block, pool_tensors=tensors)
+
     def _write_pool_rows(
-        self, block: _RobotBlock, mask: torch.Tensor, index: torch.Tensor, noise: torch.Tensor
+        self,
+        block: _RobotBlock,
+        mask: torch.Tensor,
+        index: torch.Tensor,
+        noise: torch.Tensor,
+        pool_tensors: Callable | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The device part of a pool reset: pool entries ``index`` (one per row of ``block``)
         become the env targets and model fields of the ``mask`` rows; returns their nominal
-        ``qpos``, ``qvel`` (full batch)."""
+        ``qpos``, ``qvel`` (full batch). ``pool_tensors``: :meth:`_pool_rows_tensors` of
+        ``block`` (e.g. compiled; None: called as it is)."""
+        pool_tensors = pool_tensors or functools.partial(self._pool_rows_tensors, block)
+        fields, qpos, qvel = pool_tensors(mask, index, noise)
+        block.backend.write_fields(fields, mask=mask.to(block.backend.device), recompute=False)
+        return qpos, qvel
+
+    def _pool_rows_tensors(
+        self, block: _RobotBlock, mask: torch.Tensor, index: torch.Tensor, noise: torch.Tensor
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+        """:meth:`_write_pool_rows` but for the model fields: writes the env targets of the
+        ``mask`` rows and returns the gathered model fields (full block) and nominal state."""
         e = block.pool.gather(index)
         self._store_targets(block, e, mask=mask)
         fields = {k.removeprefix("field."): v for k, v in e.items() if k.startswith("field.")}
-        block.backend.write_fields(fields, mask=mask.to(block.backend.device), recompute=False)
-        return self._nominal_state(
+        qpos, qvel = self._nominal_state(
             block, None, e["q_nominal"], e["jnt_range"], e["spawn_height"], noise
         )
+        return fields, qpos, qvel
 
     def _reset_rows(
         self, mask: torch.Tensor, draws: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None
@@ -685,14 +726,39 @@ class LeggedEnv(EnvBase):
         the resets of the done envs, with ``draws`` (per robot, see :meth:`_reset_rows`) or
         drawing itself. Env buffers are only updated in place (what a CUDA-graph replay needs).
         Returns the step's output and :meth:`_auto_reset`'s terminal observation."""
+        target, limits = self._maybe_compiled("actuate", self._actuate)(action)
+        self.step_physics(target, limits)
+        js, gs, nan_resets, overflow_resets, terminated, truncated, reward = self._maybe_compiled(
+            "step_terms", self._step_terms
+        )()
+        out = self._observe(nan_resets, overflow_resets, (js, gs))
+        done = terminated | truncated
+        out.set(keys.REWARD, reward)
+        out.set(keys.TERMINATED, terminated)
+        out.set(keys.TRUNCATED, truncated)
+        out.set(keys.DONE, done)
+        terminal = None
+        if self.cfg.auto_reset:
+            terminal = self._auto_reset(out, done.squeeze(-1), draws)
+        return out, terminal
+
+    def _actuate(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The step's tensor work before the physics: clean the actions (non-finite -> 0, clipped
+        to [-1, 1], padded joints 0) and keep them as :attr:`prev_action`, count the step, and
+        return the PD targets ``(N, J)`` and torque-speed limits ``(N, J, 2)``."""
         action = torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0).clamp(-1.0, 1.0)
         action = torch.where(self.joint_mask, action, torch.zeros_like(action))
         target = joint_targets(action, self.q_nominal, self.action_scale)
         # Joint velocities at the start of the step: the ones the last observation was built from.
         limits = torque_speed_limits(self._last_qd, self.max_torque, self.max_velocity)
-        self.step_physics(target, limits)
         self.prev_action.copy_(action)
         self.step_count += 1
+        return target, limits
+
+    def _step_terms(self) -> tuple[torch.Tensor, ...]:
+        """The step's tensor work after the physics: the observation terms (:meth:`_fresh_terms`
+        without the gather twice), the NaN/explosion and overflow flags ``(N, 1)`` int64, and
+        ``terminated``, ``truncated`` ``(N, 1)`` bool and the reward ``(N, 1)``."""
         overflow = torch.cat([b.backend.overflow.to(self.device) for b in self.blocks])
         full = self._gather_state()
         root, root_vel, q, qd, tau = self._split_state(full)
@@ -706,20 +772,30 @@ class LeggedEnv(EnvBase):
         fell = (height < self.min_height_fraction * self.spawn_height) | (up_z < self.min_up_z)
         terminated = (fell | exploded | overflow)[:, None]
         truncated = (self.step_count >= self.max_episode_steps) & ~terminated
-        out = self._observe(exploded[:, None].long(), overflow[:, None].long(), full)
+        js, gs = self._observation_terms(full)
         reward = self.cfg.alive_reward * (~terminated).float()
-        out.set(keys.REWARD, reward)
-        out.set(keys.TERMINATED, terminated)
-        out.set(keys.TRUNCATED, truncated)
-        out.set(keys.DONE, terminated | truncated)
-        terminal = None
-        if self.cfg.auto_reset:
-            terminal = self._auto_reset(out, (terminated | truncated).squeeze(-1), draws)
-        return out, terminal
+        return (
+            js,
+            gs,
+            exploded[:, None].long(),
+            overflow[:, None].long(),
+            terminated,
+            truncated,
+            reward,
+        )
 
-    #: Entries of :meth:`_observe` that are copies of env buffers, which a reset writes in the
-    #: reset rows only.
-    _BUFFER_COPIES = (keys.TARGET, keys.GROUND_TRUTH, keys.STEP_COUNT)
+    def _maybe_compiled(self, name: str, fn: Callable) -> Callable:
+        """``fn``, or with ``compile_step`` its :class:`~activeid.envs.compiled.CompiledOrEager`
+        (made once per ``name``)."""
+        if not self.cfg.compile_step:
+            return fn
+        wrapped = self._compiled_fns.get(name)
+        if wrapped is None:
+            from activeid.envs.compiled import CompiledOrEager
+
+            wrapped = CompiledOrEager(fn, backend=self.cfg.compile_backend, name=name)
+            self._compiled_fns[name] = wrapped
+        return wrapped
 
     def _constant_buffers(self) -> dict:
         """The :attr:`constant_keys` entries and the env buffers they hold."""
@@ -741,19 +817,43 @@ class LeggedEnv(EnvBase):
         # A new structure over the same tensors: out's nested entries are replaced below.
         terminal = out.select(*self.observation_spec.keys()).clone(recurse=False)
         self._reset_rows(done, draws)
-        zeros = torch.zeros(self.num_envs, 1, dtype=torch.int64, device=self.device)
-        fresh = self._observe(zeros, zeros).exclude(*self.constant_keys)
-        # Copies of env buffers (targets, ground truth, step count) already hold the new values in
-        # the reset rows only, so they are taken as they are; the rest is merged by row.
-        merged = fresh.exclude(*self._BUFFER_COPIES)
-        out.update(fresh.select(*self._BUFFER_COPIES))
-        out.update(
-            merged.apply(
-                lambda new, old: torch.where(done.view(-1, *([1] * (new.dim() - 1))), new, old),
-                terminal.select(*merged.keys(True, True)),
-            )
+        obs, info = out.get(keys.OBS), out.get(keys.INFO)
+        js, gs, nan_resets, overflow_resets = self._maybe_compiled(
+            "reset_terms", self._reset_terms
+        )(
+            done,
+            obs.get("joint_state"),
+            obs.get("general_state"),
+            info.get("nan_resets"),
+            info.get("overflow_resets"),
         )
+        out.set((keys.OBS, "joint_state"), js)
+        out.set((keys.OBS, "general_state"), gs)
+        out.set((keys.INFO, "nan_resets"), nan_resets)
+        out.set((keys.INFO, "overflow_resets"), overflow_resets)
+        # Copies of env buffers (targets, ground truth, step count) hold the new values in the
+        # reset rows only, so they are taken as they are.
+        out.update(self._buffer_copies())
         return terminal
+
+    def _reset_terms(
+        self,
+        done: torch.Tensor,
+        joint_state: torch.Tensor,
+        general_state: torch.Tensor,
+        nan_resets: torch.Tensor,
+        overflow_resets: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """After an auto-reset: the step's observation terms and reset counts with the ``done``
+        rows replaced by those of the reset state (counts 0)."""
+        js, gs = self._fresh_terms()
+        rows = done[:, None]
+        return (
+            torch.where(rows[..., None], js, joint_state),
+            torch.where(rows, gs, general_state),
+            nan_resets.masked_fill(rows, 0),
+            overflow_resets.masked_fill(rows, 0),
+        )
 
     def _native_autoreset_set_invalid_next_observation(
         self, tensordict: TensorDictBase
@@ -853,13 +953,10 @@ class LeggedEnv(EnvBase):
             stream.wait_stream(main)
         return list(self._side_streams)
 
-    def _observe(
-        self,
-        nan_resets: torch.Tensor,
-        overflow_resets: torch.Tensor,
-        full_state: torch.Tensor | None = None,
-    ) -> TensorDictBase:
-        full_state = self._gather_state() if full_state is None else full_state
+    def _observation_terms(self, full_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Joint ``(N, J, 4)`` and general ``(N, 6)`` observation terms of :meth:`_gather_state`'s
+        rows (padded joints 0, non-finite values 0, clipped to +-10); keeps the joint velocities
+        for the next step's torque limits."""
         root, root_vel, q, qd, tau = self._split_state(full_state)
         torch.nan_to_num(qd, nan=0.0, posinf=0.0, neginf=0.0, out=self._last_qd)
         js = joint_state(q, qd, tau, self.q_nominal, self.prev_action, self.nominal_max_torque)
@@ -867,26 +964,50 @@ class LeggedEnv(EnvBase):
         js = torch.where(self.joint_mask[..., None], js, torch.zeros_like(js))
         js = torch.nan_to_num(js, nan=0.0, posinf=0.0, neginf=0.0).clamp(-10.0, 10.0)
         gs = torch.nan_to_num(gs, nan=0.0, posinf=0.0, neginf=0.0).clamp(-10.0, 10.0)
-        n = self.num_envs
-        return TensorDict(
-            {
-                keys.OBS: {"joint_state": js, "general_state": gs},
-                keys.TARGET: {
-                    "joint": self.true_joint_norm.clone(),
-                    "general": self.true_general_norm.clone(),
-                    "joint_physical": self.true_joint_phys.clone(),
-                    "general_physical": self.true_general_phys.clone(),
-                },
-                keys.GROUND_TRUTH: {
-                    "total_mass": self.gt_total_mass.clone(),
-                    "com": self.gt_com.clone(),
-                    "inertia": self.gt_inertia.clone(),
-                },
-                keys.INFO: {"nan_resets": nan_resets, "overflow_resets": overflow_resets},
-                keys.STEP_COUNT: self.step_count.clone(),
-                # Never modified in place, so shared rather than copied every step.
-                **self._constant_buffers(),
-            },
-            batch_size=[n],
-            device=self.device,
-        )
+        return js, gs
+
+    def _fresh_terms(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_observation_terms` of the simulators' current state."""
+        return self._observation_terms(self._gather_state())
+
+    #: Env buffers that :meth:`_buffer_copies` copies, and where they go in an observation.
+    _COPIED_BUFFERS: tuple[tuple[NestedKey, str], ...] = (
+        ((keys.TARGET, "joint"), "true_joint_norm"),
+        ((keys.TARGET, "general"), "true_general_norm"),
+        ((keys.TARGET, "joint_physical"), "true_joint_phys"),
+        ((keys.TARGET, "general_physical"), "true_general_phys"),
+        ((keys.GROUND_TRUTH, "total_mass"), "gt_total_mass"),
+        ((keys.GROUND_TRUTH, "com"), "gt_com"),
+        ((keys.GROUND_TRUTH, "inertia"), "gt_inertia"),
+        (keys.STEP_COUNT, "step_count"),
+    )
+
+    def _buffer_copies(self) -> TensorDict:
+        """Copies of the env buffers an observation carries (targets, ground truth, step count),
+        made by one multi-tensor copy (a kernel per dtype on CUDA)."""
+        sources = [getattr(self, name) for _, name in self._COPIED_BUFFERS]
+        copies = [torch.empty_like(t) for t in sources]
+        torch._foreach_copy_(copies, sources)
+        out = TensorDict({}, batch_size=[self.num_envs], device=self.device)
+        for (key, _), value in zip(self._COPIED_BUFFERS, copies, strict=True):
+            out.set(key, value)
+        return out
+
+    def _observe(
+        self,
+        nan_resets: torch.Tensor,
+        overflow_resets: torch.Tensor,
+        terms: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> TensorDictBase:
+        """The observation entries: ``terms`` (joint and general observation terms; None: those
+        of the current state), the reset counts, copies of the env buffers and the constant
+        buffers."""
+        if terms is None:
+            terms = self._maybe_compiled("fresh_terms", self._fresh_terms)()
+        js, gs = terms
+        out = self._buffer_copies()
+        out.set(keys.OBS, {"joint_state": js, "general_state": gs})
+        out.set(keys.INFO, {"nan_resets": nan_resets, "overflow_resets": overflow_resets})
+        # Never modified in place, so shared rather than copied every step.
+        out.update(self._constant_buffers())
+        return out

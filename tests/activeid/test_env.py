@@ -425,35 +425,101 @@ def _staggered_pool_run(
     return torch.stack(out, 1), torch.stack(roots, 1)
 
 
+def _same_staggered_runs(
+    variant: dict, steps: int, wrapped: bool, backend: str = "mujoco"
+) -> LeggedEnv:
+    """Run :func:`_staggered_pool_run` on a 4-env go2 + g1 auto_reset pool env (CPU device)
+    without and with the options ``variant``; assert that every step resets some envs and that
+    both give the same data bit for bit. Returns the ``variant`` env."""
+    runs = []
+    for options in ({}, variant):
+        env = make_env(
+            backend=backend,
+            robots=("go2", "g1"),
+            num_envs=4,
+            episode_length_s=0.04,
+            init_joint_noise=0.05,
+            pool_size=16,
+            alive_reward=1.0,
+            auto_reset=True,
+            **options,
+        )
+        runs.append(_staggered_pool_run(env, steps, wrapped))
+    (plain, plain_roots), (other, other_roots) = runs
+    assert plain["next", keys.DONE].any(0).all()  # every step resets some envs
+    for a, b in ((plain, other), (plain_roots, other_roots)):
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        for key in a.keys(True, True):
+            assert torch.equal(a.get(key), b.get(key)), key
+    return env
+
+
 @pytest.mark.parametrize("wrapped", [False, True])
 def test_env_graph_step_function_gives_the_auto_reset_steps(wrapped: bool) -> None:
     """The step function that ``graph_step`` replays as a CUDA graph (on the CPU: run eagerly,
     its pool draws made before it at every step) gives the auto_reset step's data bit for bit,
     the same pool entries and joint noise included, stepped directly and inside transforms; the
     constant entries stay the env buffers."""
-    runs = []
-    for graph_step in (False, True):
-        env = _make(
-            4,
-            robots=("go2", "g1"),
-            episode_length_s=0.04,
-            init_joint_noise=0.05,
-            pool_size=16,
-            alive_reward=1.0,
-            auto_reset=True,
-            graph_step=graph_step,
-        )
-        runs.append((env, *_staggered_pool_run(env, 6, wrapped)))
-    (_, eager, eager_roots), (env, graphed, graphed_roots) = runs
-    assert eager["next", keys.DONE].any(0).all()  # every step resets some envs
-    for a, b in ((eager, graphed), (eager_roots, graphed_roots)):
-        assert set(a.keys(True, True)) == set(b.keys(True, True))
-        for key in a.keys(True, True):
-            assert torch.equal(a.get(key), b.get(key)), key
+    env = _same_staggered_runs({"graph_step": True}, 6, wrapped)
     td = env.reset()
     td.set(keys.ACTION, torch.zeros(4, env.max_joints))
     step, _ = env.step_and_maybe_reset(td)
     assert step["next", keys.JOINT_MASK] is env.joint_mask
+
+
+def _compare_compile_step(backend: str, graph_step: bool, compiled_names: set[str]) -> None:
+    """``compile_step`` traced with the ``aot_eager`` backend (Dynamo and functionalization,
+    no generated kernels) against the eager env, on the CPU device: the functions
+    ``compiled_names`` were compiled with no fallback to eager, and the data are the eager env's
+    bit for bit through resets at every step (inside transforms)."""
+    variant = {"graph_step": graph_step, "compile_step": True, "compile_backend": "aot_eager"}
+    env = _same_staggered_runs(variant, 5, wrapped=True, backend=backend)
+    assert set(env._compiled_fns) == compiled_names
+    assert not any(f.eager for f in env._compiled_fns.values())
+
+
+_STEP_FUNCTIONS = {"actuate", "step_terms", "reset_terms", "fresh_terms"}
+
+
+@pytest.mark.parametrize("graph_step", [False, True])
+def test_env_compile_step_gives_the_eager_data(graph_step: bool) -> None:
+    """CPU MuJoCo: every step function and the tensor part of the pool resets compile (the
+    model writes go through the host, outside them) and give the eager data."""
+    _compare_compile_step("mujoco", graph_step, {*_STEP_FUNCTIONS, "pool_rows_0", "pool_rows_1"})
+
+
+@pytest.mark.warp
+def test_env_compile_step_on_warp_traces_the_model_writes_too() -> None:
+    """MuJoCo-Warp (CPU device): the pool resets compile whole, model-field writes included,
+    and the data are the eager env's."""
+    pytest.importorskip("mujoco_warp")
+    _compare_compile_step("warp", True, {*_STEP_FUNCTIONS, "pool_rows_0", "pool_rows_1"})
+
+
+def test_graphed_call_output_copies_are_equal_and_own_their_memory() -> None:
+    """The copies GraphedCall hands out (one multi-tensor copy) have the outputs' structure,
+    values and dtypes, and share no memory with them (a replay overwrites those)."""
+    from tensordict import TensorDict
+
+    from activeid.envs.graph import copy_outputs
+
+    td = TensorDict(
+        {"a": torch.randn(4, 3), "b": {"c": torch.rand(4) > 0.5, "d": torch.arange(4)}},
+        batch_size=[4],
+    )
+    outputs = (td, torch.randn(2, 2))
+    copies = copy_outputs(outputs)
+    assert isinstance(copies, tuple) and isinstance(copies[0], TensorDict)
+    assert copies[0].batch_size == td.batch_size
+    for want, got in ((td, copies[0]), (outputs[1], copies[1])):
+        want = want if isinstance(want, TensorDict) else TensorDict({"x": want})
+        got = got if isinstance(got, TensorDict) else TensorDict({"x": got})
+        for key in want.keys(True, True):
+            assert (
+                torch.equal(want.get(key), got.get(key))
+                and want.get(key).dtype == got.get(key).dtype
+            )
+            assert want.get(key).data_ptr() != got.get(key).data_ptr()
 
 
 def test_env_graph_step_updates_its_buffers_in_place() -> None:

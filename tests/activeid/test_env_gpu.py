@@ -169,6 +169,23 @@ def test_graph_step_gives_the_eager_auto_reset_step() -> None:
     assert td_graph["obs", "joint_mask"] is graphed.joint_mask
 
 
+@pytest.mark.parametrize("graph_step", [False, True])
+def test_compile_step_gives_the_eager_step(graph_step: bool) -> None:
+    """The step's tensor work compiled by inductor (compile_step), launched op by op or replayed
+    inside the step's CUDA graph, gives the eager step's data (the two run in lockstep): every
+    step function compiled (none fell back to eager)."""
+    options = {"pool_size": 16, "auto_reset": True, "init_joint_noise": 0.05}
+    eager = _graphed_pool_env(**options)
+    compiled = _graphed_pool_env(**options, graph_step=graph_step, compile_step=True)
+    _, resets = _run_in_lockstep(eager, compiled)
+    assert resets > 0
+    names = {"actuate", "step_terms", "reset_terms", "fresh_terms", "pool_rows_0", "pool_rows_1"}
+    assert set(compiled._compiled_fns) == names
+    assert not any(f.eager for f in compiled._compiled_fns.values())
+    if graph_step:
+        assert not compiled._step_graph.eager
+
+
 def test_graphed_call_does_the_work_once_per_call() -> None:
     """GraphedCall: warm-up calls, the capturing call and replays each do the function's work
     exactly once, and outputs stay valid after the next call; a function that cannot be captured

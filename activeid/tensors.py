@@ -1,0 +1,16 @@
+"""Tensor helpers shared by the env and the backends."""
+
+from __future__ import annotations
+
+import torch
+
+
+def masked_write(dst: torch.Tensor, mask: torch.Tensor, value: torch.Tensor) -> None:
+    """``dst[mask] = value[mask]`` in place, without a host synchronization (``mask``
+    broadcasts against ``dst``; ``value`` has ``dst``'s shape): one ``torch.where`` kernel
+    writing into ``dst``, or, while ``torch.compile`` traces (whose ``out=`` support excludes
+    views), a ``torch.where`` copied into ``dst``, which the compiler fuses."""
+    if torch.compiler.is_compiling():
+        dst.copy_(torch.where(mask, value, dst))
+    else:
+        torch.where(mask, value, dst, out=dst)
