@@ -43,6 +43,7 @@
 #            eager against torch.compile'd (env.compile_step: inductor fuses the small kernels);
 #   train_graph_step issue 6: the paper-scale iteration at 4096 envs with env.graph_step=true
 #            (as base);
+#   train_compile issue 6: the same with env.compile_step=true too;
 #   env      issue 3: env vs physics with the embodiment pool, 4096 / 8192 / 16384 worlds per robot;
 #   tests    the GPU tests (CPU/GPU parity, graphs, masked resets), but the triton GRU ones (its
 #            first use compiles and autotunes for longer than the item may take; $TESTS_K, if set,
@@ -92,16 +93,17 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     determinism) item env_deterministic 240 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --deterministic-physics 0 1 ;;
     graph_policy) item train_4096_graph_policy 150 7 $tt $FAST ;;
     graphstep) item env_graph_step 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 0 1 ;;
-    sprofile) item env_step_profile 200 14 $eb --robots go2 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 0 1 --kernel-profile ;;
-    compile) item env_compile_step 300 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --compile-step 0 1 --kernel-profile ;;
+    sprofile) item env_step_profile 200 150 $eb --robots go2 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 0 1 --kernel-profile ;;
+    compile) item env_compile_step 300 260 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --compile-step 0 1 --kernel-profile ;;
     train_graph_step) item train_4096_graph_step 150 7 $tt env.graph_step=true ;;
+    train_compile) item train_4096_compile_step 240 7 $tt env.graph_step=true env.compile_step=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
-    tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 30 python3 -P -m pytest -m gpu --warp-device cuda -q -k "${TESTS_K:-not triton}" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
+    tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 150 python3 -P -m pytest -m gpu --warp-device cuda -q -p no:logging --tb=short -k "${TESTS_K:-not triton}" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
       echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
-    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step modules amp env memory growth tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step train_compile modules amp env memory growth tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"
