@@ -300,8 +300,8 @@ def profile_env(env: LeggedEnv, steps: int, top: int = 25) -> str:
 #: ATen operations that launch no kernel (views, metadata, allocation).
 _NO_KERNEL_OPS = frozenset(
     "view _unsafe_view slice select split split_with_sizes expand unsqueeze squeeze t transpose "
-    "as_strided alias detach unbind permute reshape _reshape_alias lift_fresh empty new_empty empty_like "
-    "empty_strided".split()
+    "as_strided alias detach unbind permute reshape _reshape_alias lift_fresh empty new_empty "
+    "empty_like empty_strided".split()
 )
 
 
