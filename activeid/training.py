@@ -42,6 +42,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from activeid import distributed, keys
+from activeid.envs.graph import current_cuda_stream, recover_from_failed_capture
 from activeid.envs.legged_env import EnvCfg, LeggedEnv
 from activeid.randomization import RandomizationCfg
 
@@ -400,9 +401,11 @@ class ActiveIdTrainer:
     def _run_rollout_policy(self, td: TensorDictBase) -> TensorDictBase:
         if self.rollout_policy is self.policy:
             return self.policy(td)
+        stream = current_cuda_stream(self.device)
         try:
             return self.rollout_policy(td)
         except RuntimeError as err:  # the capture failed: stay eager from now on
+            recover_from_failed_capture(self.device, stream)
             warnings.warn(
                 f"CUDA-graph capture of the rollout policy failed ({err}); running it eagerly",
                 stacklevel=2,
@@ -554,9 +557,11 @@ class ActiveIdTrainer:
             if self._graph_layout is False:
                 self._graph_layout = layout
             if layout == self._graph_layout:
+                stream = current_cuda_stream(self.device)
                 try:
                     return dict(self._graph_step(split_repeated(sub)).items())
                 except (RuntimeError, ValueError) as err:  # capture failed, or another shape
+                    recover_from_failed_capture(self.device, stream)
                     warnings.warn(
                         f"CUDA-graph capture of the update step failed ({err}); running it eagerly",
                         stacklevel=2,

@@ -71,14 +71,23 @@ class GraphedCall:
         return out
 
     def _capture_and_replay(self, args: Sequence[torch.Tensor]) -> tuple[Any, ...]:
+        device = args[0].device
+        main = torch.cuda.current_stream(device)
         static_in = [a.clone() for a in args]
         graph = torch.cuda.CUDAGraph()
+        capture_stream = torch.cuda.Stream(device)
+        capture_stream.wait_stream(main)
         gc_enabled = gc.isenabled()
         gc.disable()  # a destructor that launches work would be recorded into the capture
         try:
-            with torch.cuda.device(args[0].device), torch.cuda.graph(graph):
-                static_out = tuple(self.fn(*static_in))
+            with torch.cuda.device(device), torch.cuda.stream(capture_stream):
+                graph.capture_begin()
+                try:
+                    static_out = tuple(self.fn(*static_in))
+                finally:
+                    graph.capture_end()  # raises if the capture was invalidated
         except Exception as err:  # noqa: BLE001 - a long run steps eagerly rather than stops
+            recover_from_failed_capture(device, main)
             warnings.warn(
                 f"CUDA-graph capture of {self.name} failed ({err}); running it eagerly",
                 stacklevel=3,
@@ -88,6 +97,7 @@ class GraphedCall:
         finally:
             if gc_enabled:
                 gc.enable()
+        main.wait_stream(capture_stream)
         self.graph, self._static_in, self._static_out = graph, static_in, static_out
         graph.replay()
         return copy_outputs(static_out)
@@ -109,3 +119,28 @@ def copy_outputs(outputs: Sequence[Any]) -> tuple[Any, ...]:
     copies = [torch.empty_like(t) for t in leaves]
     torch._foreach_copy_(copies, leaves)
     return tree_unflatten(copies, spec)
+
+
+def current_cuda_stream(device: torch.device) -> torch.cuda.Stream | None:
+    """The current CUDA stream of ``device`` (None for a CPU device): what to hand
+    :func:`recover_from_failed_capture` if a capture attempted next fails."""
+    return torch.cuda.current_stream(device) if device.type == "cuda" else None
+
+
+def recover_from_failed_capture(device: torch.device, stream: torch.cuda.Stream | None) -> None:
+    """Undo what an interrupted CUDA-graph capture on ``device`` leaves behind, so that eager
+    work can go on: ``stream`` (the one current before the capture) is made current again, and
+    the device's default generator gets a fresh copy of its state.
+
+    When ending a capture raises (the capture was invalidated, e.g. by a host read),
+    ``torch.cuda.graph`` neither leaves its stream context nor ends the generator's capture, so
+    every later random draw on the device fails with "Offset increment outside graph capture
+    encountered unexpectedly" (seen on an H100 with torch 2.11). A stream still capturing
+    cannot be recovered here; its capture must have been ended by the caller. A no-op for
+    ``stream`` None (a CPU device)."""
+    if stream is None:
+        return
+    torch.cuda.set_stream(stream)
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    generator = torch.cuda.default_generators[index]
+    generator.graphsafe_set_state(generator.clone_state())

@@ -41,6 +41,7 @@ from activeid.descriptions import (
     JOINT_NORMALIZER,
     describe,
 )
+from activeid.envs.graph import current_cuda_stream, recover_from_failed_capture
 from activeid.envs.observations import general_state, joint_state, trunk_height_and_up
 from activeid.ground_truth import GroundTruth
 from activeid.pool import EmbodimentPool, embodiment_targets
@@ -574,11 +575,13 @@ class LeggedEnv(EnvBase):
 
                 write = CudaGraphModule(write, warmup=2)
             self._pool_writers[id(block)] = write
+        stream = current_cuda_stream(self.device)
         try:
             qpos, qvel = write(mask, index, noise)
         except RuntimeError as err:
             if write is plain or isinstance(write, functools.partial):
                 raise  # the reset itself failed, not a graph of it: nothing to fall back to
+            recover_from_failed_capture(self.device, stream)
             warnings.warn(
                 f"CUDA-graph capture of the pool reset failed ({err}); resetting eagerly",
                 stacklevel=2,

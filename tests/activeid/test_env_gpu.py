@@ -189,7 +189,8 @@ def test_compile_step_gives_the_eager_step(graph_step: bool) -> None:
 def test_graphed_call_does_the_work_once_per_call() -> None:
     """GraphedCall: warm-up calls, the capturing call and replays each do the function's work
     exactly once, and outputs stay valid after the next call; a function that cannot be captured
-    (it reads a value on the host) warns once and then runs eagerly, again once per call."""
+    (it reads a value on the host) warns once and then runs eagerly, again once per call, and
+    the failed capture leaves the current stream and the device's random generator usable."""
     from activeid.envs.graph import GraphedCall
 
     count = torch.zeros((), device="cuda")
@@ -211,6 +212,10 @@ def test_graphed_call_does_the_work_once_per_call() -> None:
 
     count.zero_()
     failing = GraphedCall(bump_and_read, warmup=1)
+    stream = torch.cuda.current_stream()
     with pytest.warns(UserWarning, match="running it eagerly"):
         outs = [failing(torch.tensor(1.0, device="cuda"))[0] for _ in range(4)]
     assert failing.eager and [o.item() for o in outs] == [1.0, 2.0, 3.0, 4.0]
+    # The failed capture left nothing behind: the same current stream, random draws work.
+    assert torch.cuda.current_stream() == stream
+    assert torch.randn(3, device="cuda").isfinite().all()
