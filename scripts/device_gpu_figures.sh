@@ -40,7 +40,9 @@
 #   sprofile issue 3: go2 at 4096 worlds (as graphstep), a torch.profiler table of the step op by
 #            op and of the graphed step: which kernels (glue, resets, physics) take the device time;
 #   compile  issue 3: go2 and g1 at 4096 worlds, the graphed step (as graphstep) with its tensor work
-#            eager against torch.compile'd (env.compile_step: inductor fuses the small kernels);
+#            eager against torch.compile'd (env.compile_step: inductor fuses the small kernels;
+#            $COMPILE_ROBOTS replaces "go2 g1", $COMPILE_FLAGS the --kernel-profile flag, e.g.
+#            COMPILE_FLAGS="--repeats 3");
 #   train_graph_step issue 6: the paper-scale iteration at 4096 envs with env.graph_step=true
 #            (as base);
 #   train_compile issue 6: the same with env.compile_step=true too;
@@ -94,7 +96,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     graph_policy) item train_4096_graph_policy 150 7 $tt $FAST ;;
     graphstep) item env_graph_step 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 0 1 ;;
     sprofile) item env_step_profile 200 150 $eb --robots go2 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 0 1 --kernel-profile ;;
-    compile) item env_compile_step 300 260 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --compile-step 0 1 --kernel-profile ;;
+    compile) item env_compile_step 300 260 $eb --robots ${COMPILE_ROBOTS:-go2 g1} --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --compile-step 0 1 ${COMPILE_FLAGS:---kernel-profile} ;;
     train_graph_step) item train_4096_graph_step 150 7 $tt env.graph_step=true ;;
     train_compile) item train_4096_compile_step 240 7 $tt env.graph_step=true env.compile_step=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
