@@ -94,10 +94,11 @@ class EnvOptions:
             (:class:`~activeid.envs.graph.GraphedCall`), so that the host launches one graph
             per step instead of some 200 kernels and the TensorDict work around them. Needs
             ``auto_reset`` and a pool; the pool draws (entries, joint noise) are made outside the
-            graph, from the same generator, at every step. In the graph the robots' simulators
-            run one after the other (not on overlapping streams). On the CPU the same step
-            function runs eagerly (what the CPU tests check). A capture that fails warns and
-            steps eagerly.
+            graph, from the same generator, at every step. With several robots the step is two
+            graphs, before and after the physics, and the robots' simulators run between them
+            on their own streams, overlapping (:meth:`LeggedEnv._make_step_graph`). On the CPU
+            the same step functions run eagerly (what the CPU tests check). A capture that fails
+            warns and steps eagerly.
         compile_step: Compile the step's tensor work between simulator calls with
             ``torch.compile`` (:class:`~activeid.envs.compiled.CompiledOrEager`): the action to
             targets and torque limits, the state gather, observations and terminations, each
@@ -275,6 +276,8 @@ class LeggedEnv(EnvBase):
         #: With graph_step: the step function, replayed as a CUDA graph on CUDA (built at the
         #: first step).
         self._step_graph: Callable[..., tuple[TensorDictBase, TensorDictBase]] | None = None
+        #: The GraphedCalls that step is made of (none on the CPU).
+        self._step_graph_parts: list = []
         #: With compile_step: the compiled step functions, by name (made at first use).
         self._compiled_fns: dict[str, Callable] = {}
         self.max_episode_steps = round(cfg.episode_length_s / CONTROL_DT)
@@ -700,24 +703,62 @@ class LeggedEnv(EnvBase):
             out, self._terminal = self._advance(action)
             return out
         if self._step_graph is None:
-            self._step_graph = self._graphable_step
-            if self.device.type == "cuda":
-                from activeid.envs.graph import GraphedCall
-
-                self._step_graph = GraphedCall(self._graphable_step, name="the env step")
+            self._step_graph = self._make_step_graph()
         draws = [t for b in self.blocks for t in self._pool_draw(b)]
         out, self._terminal = self._step_graph(action, *draws)
         out.update(self._constant_buffers())
         return out
+
+    def _make_step_graph(self) -> Callable[..., tuple[TensorDictBase, TensorDictBase]]:
+        """The step ``graph_step`` runs, ``(action, *draws) -> (out, terminal)`` (``draws``: every
+        robot's :meth:`_pool_draw`, in order; outputs without the constant entries).
+
+        One robot: :meth:`_graphable_step` as one CUDA graph. Several robots: the step split
+        around the physics, the work before it (:meth:`_actuate`) and after it
+        (:meth:`_graphable_outcome`) each one graph, and the robots' simulators between them on
+        their own CUDA streams (:meth:`step_physics`: each robot's physics is a graph of its own),
+        so that they overlap; captured inside one graph, side streams invalidated the capture
+        (H100, ninth session), and the robots then ran one after the other. On the CPU the same
+        functions run eagerly. The graphs are kept in :attr:`_step_graph_parts`."""
+        cuda = self.device.type == "cuda"
+        self._step_graph_parts = []
+
+        def graphed(fn: Callable, name: str) -> Callable:
+            if not cuda:
+                return fn
+            from activeid.envs.graph import GraphedCall
+
+            call = GraphedCall(fn, name=name)
+            self._step_graph_parts.append(call)
+            return call
+
+        if len(self.blocks) == 1:
+            return graphed(self._graphable_step, "the env step")
+        before = graphed(self._maybe_compiled("actuate", self._actuate), "the env step's actuation")
+        after = graphed(self._graphable_outcome, "the env step's outcome")
+
+        def split_step(action: torch.Tensor, *draws: torch.Tensor) -> tuple:
+            target, limits = before(action)
+            self.step_physics(target, limits)
+            return after(*draws)
+
+        return split_step
 
     def _graphable_step(
         self, action: torch.Tensor, *draws: torch.Tensor
     ) -> tuple[TensorDictBase, TensorDictBase]:
         """:meth:`_advance` with every robot's pool draws given (``index, noise`` per robot, in
         order), its outputs without the constant entries (env buffers, which a graph's cloned
-        outputs would not be): the step ``graph_step`` replays."""
+        outputs would not be): the one-robot step ``graph_step`` replays."""
+        target, limits = self._maybe_compiled("actuate", self._actuate)(action)
+        self.step_physics(target, limits)
+        return self._graphable_outcome(*draws)
+
+    def _graphable_outcome(self, *draws: torch.Tensor) -> tuple[TensorDictBase, TensorDictBase]:
+        """:meth:`_outcome` with the pool draws given as in :meth:`_graphable_step`, its outputs
+        without the constant entries."""
         pairs = list(zip(draws[0::2], draws[1::2], strict=True))
-        out, terminal = self._advance(action, pairs)
+        out, terminal = self._outcome(pairs)
         return out.exclude(*self.constant_keys), terminal.exclude(*self.constant_keys)
 
     def _advance(
@@ -731,6 +772,13 @@ class LeggedEnv(EnvBase):
         Returns the step's output and :meth:`_auto_reset`'s terminal observation."""
         target, limits = self._maybe_compiled("actuate", self._actuate)(action)
         self.step_physics(target, limits)
+        return self._outcome(draws)
+
+    def _outcome(
+        self, draws: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None
+    ) -> tuple[TensorDictBase, TensorDictBase | None]:
+        """The step's work after the physics: observation, terminations and (``auto_reset``) the
+        resets of the done envs (``draws`` as in :meth:`_advance`)."""
         js, gs, nan_resets, overflow_resets, terminated, truncated, reward = self._maybe_compiled(
             "step_terms", self._step_terms
         )()
@@ -939,10 +987,10 @@ class LeggedEnv(EnvBase):
         """One CUDA stream per robot, each made to wait for the current stream (CUDA with several
         robots); otherwise ``None`` per robot (run on the current stream).
 
-        While the current stream is capturing a CUDA graph (``graph_step``), the robots run one
-        after the other on it: with side streams, the capture of a two-robot step was
-        invalidated (H100, torch 2.11, warp 1.19, ninth session), so a graphed step does not
-        overlap the robots' physics."""
+        While the current stream is capturing a CUDA graph, the robots run one after the other
+        on it: with side streams, the capture of a two-robot step was invalidated (H100, torch
+        2.11, warp 1.19, ninth session). ``graph_step`` therefore leaves the physics of several
+        robots out of its graphs."""
         if (
             self.device.type != "cuda"
             or len(self.blocks) == 1

@@ -153,9 +153,10 @@ def test_auto_reset_step_makes_no_host_synchronization(graph_step: bool) -> None
 
 
 def test_graph_step_gives_the_eager_auto_reset_step() -> None:
-    """The whole step replayed as one CUDA graph (graph_step) gives the eager auto_reset step's
-    data: outputs, next roots, the pool entries and joint noise of its resets (the two run in
-    lockstep); the capture succeeded and the constant entries are still the env buffers."""
+    """The step replayed from CUDA graphs (graph_step; two robots: a graph before and one after
+    their physics) gives the eager auto_reset step's data: outputs, next roots, the pool entries
+    and joint noise of its resets (the two run in lockstep); the captures succeeded and the
+    constant entries are still the env buffers."""
     from activeid.envs.graph import GraphedCall
 
     eager = _graphed_pool_env(pool_size=16, auto_reset=True, init_joint_noise=0.05)
@@ -164,8 +165,9 @@ def test_graph_step_gives_the_eager_auto_reset_step() -> None:
     )
     td_graph, resets = _run_in_lockstep(eager, graphed)
     assert resets > 0
-    call = graphed._step_graph
-    assert isinstance(call, GraphedCall) and call.graph is not None and not call.eager
+    parts = graphed._step_graph_parts
+    assert len(parts) == 2  # two robots: the graphs before and after their physics
+    assert all(isinstance(c, GraphedCall) and c.graph is not None and not c.eager for c in parts)
     assert td_graph["obs", "joint_mask"] is graphed.joint_mask
 
 
@@ -182,8 +184,7 @@ def test_compile_step_gives_the_eager_step(graph_step: bool) -> None:
     names = {"actuate", "step_terms", "reset_terms", "fresh_terms", "pool_rows_0", "pool_rows_1"}
     assert set(compiled._compiled_fns) == names
     assert not any(f.eager for f in compiled._compiled_fns.values())
-    if graph_step:
-        assert not compiled._step_graph.eager
+    assert all(c.graph is not None and not c.eager for c in compiled._step_graph_parts)
 
 
 def test_graphed_call_does_the_work_once_per_call() -> None:
