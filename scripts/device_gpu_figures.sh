@@ -59,16 +59,21 @@
 # Then, in the next call, scripts/device_train_eval.sh (issue 5).
 # Seconds measured on an H100 (eighth session, warp cache restored, item after item on one machine):
 # install 34, warm 23, autoreset 37, base 75, graph_policy (as fast_auto) 74, tests 90, gru (pad scan) 22,
-# uprofile 53, graphstep 33 (ninth session). Queue for the next machine (most informative first):
-#   1. TESTS_TIMEOUT=150 bash scripts/device_gpu_figures.sh warm tests
-#      (the graph_step tests after the side-stream fix, the robot-groups graph test; not yet re-run)
-#   2. bash scripts/device_gpu_figures.sh base train_graph_step   (four robots: does graph_step pay?)
-#   3. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan"
+# uprofile 53, graphstep 33 (ninth session); sprofile 36, compile 98, train_graph_step 73, train_compile 129
+# (tenth session; compile and train_compile include ~50 s of inductor compilation).
+# Queue for the next machine (most informative first):
+#   1. TESTS_TIMEOUT=150 TESTS_K="graph_step_gives or graphed_call or robot_groups or compile_step" \
+#      bash scripts/device_gpu_figures.sh warm tests
+#      (a failed capture leaves the RNG usable; the two-graph multi-robot step is captured; robot-groups test)
+#   2. bash scripts/device_gpu_figures.sh base train_graph_step train_compile
+#      (four robots: graph_step now overlaps the robots' physics between its two graphs; base on the same machine)
+#   3. COMPILE_ROBOTS=go2 COMPILE_FLAGS="--repeats 3 --steps 100" bash scripts/device_gpu_figures.sh compile
+#      (go2's 0.90 with repeats)
+#   4. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan"
 #      "update_cudagraph=true identifier.recurrent_backend=scan loss.robot_groups=true"
-#      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"
-#      "update_cudagraph=true identifier.recurrent_backend=scan cudagraph_policy=true"' \
+#      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' \
 #      UPDATE_TIMEOUT=330 bash scripts/device_gpu_figures.sh update
-#   4. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism memory savecache
+#   5. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism memory savecache
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
