@@ -3,6 +3,7 @@ function's work exactly once (what an env step needs: a step must never run twic
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import warnings
 from collections.abc import Callable, Sequence
@@ -84,8 +85,11 @@ class GraphedCall:
                 graph.capture_begin()
                 try:
                     static_out = tuple(self.fn(*static_in))
-                finally:
-                    graph.capture_end()  # raises if the capture was invalidated
+                except BaseException:
+                    with contextlib.suppress(RuntimeError):  # the capture is invalid: end it
+                        graph.capture_end()
+                    raise
+                graph.capture_end()  # raises if the capture was invalidated without an error
         except Exception as err:  # noqa: BLE001 - a long run steps eagerly rather than stops
             recover_from_failed_capture(device, main)
             warnings.warn(
