@@ -47,6 +47,9 @@
 #            (as base);
 #   train_compile issue 6: the same with env.compile_step=true too;
 #   env      issue 3: env vs physics with the embodiment pool, 4096 / 8192 / 16384 worlds per robot;
+#   envfull  issue 3: env vs physics with every env speed option (pool, graphed resets, auto_reset,
+#            graph_step, compile_step) at $FULL_ENVS worlds (default 8192 16384) for $FULL_ROBOTS
+#            (default go2 g1; each configuration compiles for ~50 s);
 #   tests    the GPU tests (CPU/GPU parity, graphs, masked resets), but the triton GRU ones (its
 #            first use compiles and autotunes for longer than the item may take; $TESTS_K, if set,
 #            replaces the -k selection);
@@ -68,7 +71,7 @@
 #   2. bash scripts/device_gpu_figures.sh base train_graph_step train_compile
 #      (four robots: graph_step now overlaps the robots' physics between its two graphs; base on the same machine)
 #   3. COMPILE_ROBOTS=go2 COMPILE_FLAGS="--repeats 3 --steps 100" bash scripts/device_gpu_figures.sh compile
-#      (go2's 0.90 with repeats)
+#      (go2's 0.90 with repeats), then, in the next call, envfull (8192 and 16384 worlds; anymal_c t1 after)
 #   4. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan"
 #      "update_cudagraph=true identifier.recurrent_backend=scan loss.robot_groups=true"
 #      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' \
@@ -106,11 +109,12 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     train_compile) item train_4096_compile_step 240 7 $tt env.graph_step=true env.compile_step=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
+    envfull) item env_full "${FULL_TIMEOUT:-540}" 40 $eb --robots ${FULL_ROBOTS:-go2 g1} --num-envs ${FULL_ENVS:-8192 16384} --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --compile-step 1 ;;
     tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 150 python3 -P -m pytest -m gpu --warp-device cuda -q -p no:logging --tb=short -k "${TESTS_K:-not triton}" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
       echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
-    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step train_compile modules amp env memory growth tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step train_compile modules amp env envfull memory growth tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"
