@@ -476,7 +476,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             graph_step=bool(whole),
             compile_step=bool(comp),
         )
-        if args.count_ops:
+        if args.count_ops and comp:
+            print("  ops per step: not counted with compile_step (compiled code is not seen)")
+        elif args.count_ops:
             total, inside = count_step_ops(env, 10)
             print(
                 f"  ops per step: {total:.0f} kernel-launching torch operations, {inside:.0f} of "
