@@ -420,6 +420,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="embodiment pool sizes to compare (0: fresh sampling at every reset; N>0: resets draw "
         "from a device-resident pool of N pre-sampled embodiments)",
     )
+    p.add_argument(
+        "--nconmax",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="warp: contact pool sizes per world to compare (0: the backend's default, 48 for "
+        "these robots; benchmarks/contact_alloc.py measures what the motion needs)",
+    )
     switches = {
         "--graph-resets": "compare the pool reset eager (0) and replayed as a CUDA graph (1; env "
         "option graph_resets; CUDA with a pool only)",
@@ -450,7 +458,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows: list[Row] = []
     rollout_rows: list[tuple[str, int, float, float]] = []
     cases = [
-        (r, n, p, g, a, d, s, c)
+        (r, n, p, g, a, d, s, c, k)
         for r in args.robots
         for n in args.num_envs
         for p in args.pool_size
@@ -459,9 +467,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         for d in args.deterministic_physics
         for s in args.graph_step
         for c in args.compile_step
+        for k in args.nconmax
         if not (g and p == 0) and not (s and (p == 0 or not a))
     ]
-    for robot, n, pool, graph, auto, det, whole, comp in cases:
+    for robot, n, pool, graph, auto, det, whole, comp, ncon in cases:
         env = make_env(
             backend=args.backend,
             robots=(robot,),
@@ -475,6 +484,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             deterministic_physics=bool(det),
             graph_step=bool(whole),
             compile_step=bool(comp),
+            backend_options={"nconmax": ncon} if ncon else None,
         )
         if args.count_ops and comp:
             print("  ops per step: not counted with compile_step (compiled code is not seen)")
@@ -510,6 +520,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         label = robot if pool == 0 else f"{robot}+pool{pool}" + ("+graph" if graph else "")
         label += ("+auto_reset" if auto else "") + ("+deterministic" if det else "")
         label += ("+graph_step" if whole else "") + ("+compile_step" if comp else "")
+        label += f"+nconmax{ncon}" if ncon else ""
         rows.append(Row(label, n, env_sps, raw_sps, resets, ratio, share))
         if args.backend == "mujoco" and not args.no_rollout:
             rollout_rows.append(

@@ -47,6 +47,9 @@
 #            (as base);
 #   train_compile issue 6: the same with env.compile_step=true too;
 #   env      issue 3: env vs physics with the embodiment pool, 4096 / 8192 / 16384 worlds per robot;
+#   contactpool issue 6: go2 and g1 at 4096 worlds (graphed step), MuJoCo-Warp's contact pool at its
+#            default (48 per world) against 16 per world (benchmarks/contact_alloc.py measured at most
+#            4.4 in use): does a smaller pool make the physics faster?
 #   envfull  issue 3: env vs physics with every env speed option (pool, graphed resets, auto_reset,
 #            graph_step, compile_step) at $FULL_ENVS worlds (default 8192 16384) for $FULL_ROBOTS
 #            (default go2 g1; each configuration compiles for ~50 s);
@@ -77,6 +80,7 @@
 #      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' \
 #      UPDATE_TIMEOUT=330 bash scripts/device_gpu_figures.sh update
 #   5. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism memory savecache
+#   6. bash scripts/device_gpu_figures.sh contactpool
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
@@ -109,12 +113,13 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     train_compile) item train_4096_compile_step 240 7 $tt env.graph_step=true env.compile_step=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
+    contactpool) item env_contact_pool 300 20 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --nconmax 0 16 ;;
     envfull) item env_full "${FULL_TIMEOUT:-540}" 40 $eb --robots ${FULL_ROBOTS:-go2 g1} --num-envs ${FULL_ENVS:-8192 16384} --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --compile-step 1 ;;
     tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 150 python3 -P -m pytest -m gpu --warp-device cuda -q -p no:logging --tb=short -k "${TESTS_K:-not triton}" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
       echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
-    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step train_compile modules amp env envfull memory growth tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step train_compile modules amp env contactpool envfull memory growth tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"
