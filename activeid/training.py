@@ -36,7 +36,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
-from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.envs import Compose, InitTracker
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
@@ -44,6 +44,7 @@ from torchrl.objectives.value import GAE
 from activeid import distributed, keys
 from activeid.envs.graph import current_cuda_stream, recover_from_failed_capture
 from activeid.envs.legged_env import EnvCfg, LeggedEnv
+from activeid.envs.transformed import LeggedTransformedEnv
 from activeid.randomization import RandomizationCfg
 
 if TYPE_CHECKING:
@@ -392,7 +393,7 @@ class ActiveIdTrainer:
             reset: Reset it and start the rollout from there.
         """
         self.base_env = env
-        self.env = TransformedEnv(
+        self.env = LeggedTransformedEnv(
             env, Compose(InitTracker(), self.identifier.make_tensordict_primer())
         )
         if reset:

@@ -3,5 +3,6 @@
 from __future__ import annotations
 
 from activeid.envs.legged_env import EnvCfg, LeggedEnv
+from activeid.envs.transformed import LeggedTransformedEnv
 
-__all__ = ["EnvCfg", "LeggedEnv"]
+__all__ = ["EnvCfg", "LeggedEnv", "LeggedTransformedEnv"]

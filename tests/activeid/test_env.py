@@ -17,7 +17,7 @@ from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, Transform
 from torchrl.envs.utils import check_env_specs
 
 from activeid import keys
-from activeid.envs import LeggedEnv
+from activeid.envs import LeggedEnv, LeggedTransformedEnv
 
 # Not ``activeid.make_env``: under pytest's default import mode the test folder ``tests/activeid``
 # (on sys.path through ``tests/conftest.py``) shadows the package's ``__init__`` as a namespace.
@@ -362,13 +362,15 @@ def test_env_transformed_env_with_standard_transforms(auto_reset: bool) -> None:
     assert torch.allclose(r["next", "episode_reward"][:, -1], torch.full((2, 1), 2.0))
 
 
-@pytest.mark.parametrize("wrapped", [False, True])
-def test_env_auto_reset_gives_the_data_of_torchrl_resets(wrapped: bool) -> None:
+@pytest.mark.parametrize("wrapper", [None, TransformedEnv, LeggedTransformedEnv])
+def test_env_auto_reset_gives_the_data_of_torchrl_resets(wrapper: type | None) -> None:
     """An env that resets itself (``auto_reset``, TorchRL's native auto-reset) yields what
     TorchRL's resets do: the same steps, "next" holding the terminal observation and the next
-    root the reset one, stepped directly (where the env skips TorchRL's NaN-fill) and inside
-    transforms; with a pool (1 entry, so the draws at steps without a reset do not matter) and
+    root the reset one, stepped directly (where the env skips TorchRL's NaN-fill), inside
+    TorchRL's transforms and inside ``LeggedTransformedEnv`` (which skips the fill of the env's
+    own entries); with a pool (1 entry, so the draws at steps without a reset do not matter) and
     without (fresh samples)."""
+    wrapped = wrapper is not None
     for options in ({}, {"pool_size": 1}):
         runs = []
         for auto_reset in (False, True):
@@ -383,7 +385,7 @@ def test_env_auto_reset_gives_the_data_of_torchrl_resets(wrapped: bool) -> None:
             )
             base = env
             if wrapped:
-                env = TransformedEnv(env, Compose(InitTracker(), RewardSum()))
+                env = wrapper(env, Compose(InitTracker(), RewardSum()))
             td = env.reset()
             base.step_count[0] = 2  # env 0 ends alone: partial resets
             steps, roots = [], []
