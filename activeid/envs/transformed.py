@@ -19,6 +19,9 @@ class LeggedTransformedEnv(TransformedEnv):
     root needs), and the env puts its terminal observation back into ``"next"``
     (:meth:`LeggedEnv._post_step_mdp_hooks`), as it does when stepped directly. So here only the
     transforms' entries (e.g. a recurrent state) go through TorchRL's fill; the data are the same.
+    For transforms that leave the env's own entries as they are (the trainer's: ``InitTracker``
+    and the identifier's recurrent-state primer); one that rewrote them (e.g. a normalization)
+    would meet the env's untransformed terminal observation in ``"next"`` either way.
     """
 
     def _native_autoreset_set_invalid_next_observation(
