@@ -57,7 +57,8 @@
 #            first use compiles and autotunes for longer than the item may take; $TESTS_K, if set,
 #            replaces the -k selection);
 #   savecache  warp's kernel cache into $OUT as warp_cache.tgz.NN parts (15 MiB each; what comes
-#            back is at most 64 MiB together): copy them into .warp_cache/ here and carry that
+#            back is at most 64 MiB together), and inductor's (compile_step's compiled kernels) as
+#            inductor_cache.tgz.NN: copy them into .warp_cache/ here and carry that
 #            folder with the last wheel call, and device_prelude.sh restores them.
 # Each item writes its table into $OUT/<item>.txt as soon as it ends and a line (exit status,
 # seconds) into $OUT/timeline.txt; an item past its limit is stopped with SIGABRT, and its file
@@ -118,7 +119,12 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 150 python3 -P -m pytest -m gpu --warp-device cuda -q -p no:logging --tb=short -k "${TESTS_K:-not triton}" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
-      echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt" ;;
+      echo "savecache: $(du -ch "$O"/warp_cache.tgz.* | tail -1)" >> "$O/timeline.txt"
+      ind=$(python3 -c "from torch._inductor.runtime.cache_dir_utils import cache_dir; print(cache_dir())" 2>/dev/null)
+      if [ -n "$ind" ] && [ -d "$ind" ]; then
+        tar -C "$(dirname "$ind")" -czf - "$(basename "$ind")" | split -b 15M -d - "$O/inductor_cache.tgz."
+        echo "savecache inductor ($ind): $(du -ch "$O"/inductor_cache.tgz.* | tail -1)" >> "$O/timeline.txt"
+      fi ;;
     *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step train_compile modules amp env contactpool envfull memory growth tests savecache)" >&2; exit 2 ;;
   esac
 done

@@ -12,6 +12,14 @@ O=${OUT:-/tmp/out}; mkdir -p "$O"
 if [ ! -d ~/.cache/warp ] && ls .warp_cache/warp_cache.tgz.* >/dev/null 2>&1; then
   mkdir -p ~/.cache && cat .warp_cache/warp_cache.tgz.* | tar -C ~/.cache -xzf - && echo "warp cache restored"
 fi
+# The same for inductor's cache (env.compile_step's kernels; ~50 s of compilation per env shape otherwise).
+if ls .warp_cache/inductor_cache.tgz.* >/dev/null 2>&1; then
+  ind=$(python3 -c "from torch._inductor.runtime.cache_dir_utils import cache_dir; print(cache_dir())" 2>/dev/null)
+  if [ -n "$ind" ] && [ ! -d "$ind" ]; then
+    mkdir -p "$(dirname "$ind")" && cat .warp_cache/inductor_cache.tgz.* | tar -C "$(dirname "$ind")" -xzf - \
+      && echo "inductor cache restored"
+  fi
+fi
 export PYTHONWARNINGS=ignore
 # Python dumps every thread's stack on SIGABRT: `item` stops a command that runs past its limit
 # with SIGABRT, so a cut-short log ends with where it was (compiling, autotuning, waiting...).
