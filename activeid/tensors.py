@@ -14,3 +14,11 @@ def masked_write(dst: torch.Tensor, mask: torch.Tensor, value: torch.Tensor) -> 
         dst.copy_(torch.where(mask, value, dst))
     else:
         torch.where(mask, value, dst, out=dst)
+
+
+def foreach_clone(tensors: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Copies of ``tensors`` made by one multi-tensor copy (``torch._foreach_copy_``: a kernel per
+    dtype on CUDA instead of one per tensor)."""
+    copies = [torch.empty_like(t) for t in tensors]
+    torch._foreach_copy_(copies, tensors)
+    return copies

@@ -12,6 +12,8 @@ from typing import Any
 import torch
 from torch.utils._pytree import tree_flatten, tree_unflatten
 
+from activeid.tensors import foreach_clone
+
 
 class GraphedCall:
     """Call ``fn(*tensors)`` as one CUDA-graph replay instead of its hundreds of kernel launches.
@@ -120,9 +122,7 @@ def copy_outputs(outputs: Sequence[Any]) -> tuple[Any, ...]:
     """Copies of ``outputs`` (tensors and pytree collections of them, e.g. TensorDicts), made
     by one multi-tensor copy (a kernel per dtype on CUDA, instead of one per tensor)."""
     leaves, spec = tree_flatten(tuple(outputs))
-    copies = [torch.empty_like(t) for t in leaves]
-    torch._foreach_copy_(copies, leaves)
-    return tree_unflatten(copies, spec)
+    return tree_unflatten(foreach_clone(leaves), spec)
 
 
 def current_cuda_stream(device: torch.device) -> torch.cuda.Stream | None:

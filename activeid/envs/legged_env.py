@@ -49,7 +49,7 @@ from activeid.randomization import EmbodimentSampler, RandomizationCfg
 from activeid.robots import get_robot
 from activeid.robots.builder import CONTROL_DT, SUBSTEPS
 from activeid.robots.model import RobotModel, load_robot_model
-from activeid.tensors import masked_write
+from activeid.tensors import foreach_clone, masked_write
 
 
 @dataclass
@@ -750,8 +750,7 @@ class LeggedEnv(EnvBase):
         """:meth:`_advance` with every robot's pool draws given (``index, noise`` per robot, in
         order), its outputs without the constant entries (env buffers, which a graph's cloned
         outputs would not be): the one-robot step ``graph_step`` replays."""
-        target, limits = self._maybe_compiled("actuate", self._actuate)(action)
-        self.step_physics(target, limits)
+        self._drive(action)
         return self._graphable_outcome(*draws)
 
     def _graphable_outcome(self, *draws: torch.Tensor) -> tuple[TensorDictBase, TensorDictBase]:
@@ -770,9 +769,13 @@ class LeggedEnv(EnvBase):
         the resets of the done envs, with ``draws`` (per robot, see :meth:`_reset_rows`) or
         drawing itself. Env buffers are only updated in place (what a CUDA-graph replay needs).
         Returns the step's output and :meth:`_auto_reset`'s terminal observation."""
-        target, limits = self._maybe_compiled("actuate", self._actuate)(action)
-        self.step_physics(target, limits)
+        self._drive(action)
         return self._outcome(draws)
+
+    def _drive(self, action: torch.Tensor) -> None:
+        """The step up to and including the physics: :meth:`_actuate`, then every robot's
+        simulator (:meth:`step_physics`)."""
+        self.step_physics(*self._maybe_compiled("actuate", self._actuate)(action))
 
     def _outcome(
         self, draws: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None
@@ -1036,9 +1039,7 @@ class LeggedEnv(EnvBase):
     def _buffer_copies(self) -> TensorDict:
         """Copies of the env buffers an observation carries (targets, ground truth, step count),
         made by one multi-tensor copy (a kernel per dtype on CUDA)."""
-        sources = [getattr(self, name) for _, name in self._COPIED_BUFFERS]
-        copies = [torch.empty_like(t) for t in sources]
-        torch._foreach_copy_(copies, sources)
+        copies = foreach_clone([getattr(self, name) for _, name in self._COPIED_BUFFERS])
         out = TensorDict({}, batch_size=[self.num_envs], device=self.device)
         for (key, _), value in zip(self._COPIED_BUFFERS, copies, strict=True):
             out.set(key, value)

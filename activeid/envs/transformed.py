@@ -3,6 +3,8 @@ auto-reset work the env makes unnecessary."""
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
@@ -24,11 +26,16 @@ class LeggedTransformedEnv(TransformedEnv):
     would meet the env's untransformed terminal observation in ``"next"`` either way.
     """
 
+    @functools.cached_property
+    def _env_entries(self) -> frozenset[NestedKey]:
+        """The base env's own observation entries (fixed by its specs)."""
+        return frozenset(self.base_env.observation_spec.keys(True, True))
+
     def _native_autoreset_set_invalid_next_observation(
         self, tensordict: TensorDictBase
     ) -> dict[NestedKey, torch.Tensor]:
         nxt = tensordict.get("next")
-        env_entries = set(self.base_env.observation_spec.keys(True, True))
+        env_entries = self._env_entries
         others = [key for key in nxt.keys(True, True) if key not in env_entries]
         view = TensorDict({"next": nxt.select(*others)}, batch_size=tensordict.batch_size)
         filled = super()._native_autoreset_set_invalid_next_observation(view)
