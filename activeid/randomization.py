@@ -218,8 +218,10 @@ def write_model_fields(
 
     Args:
         arrays: Field name -> destination. Either numpy views of one ``MjModel`` (then ``fields``
-            hold that model's values, ``(*shape)``, and ``rows`` is None), or per-world torch views
-            ``(num_worlds, *shape)`` (then ``fields`` hold ``(k, *shape)`` values for ``rows``).
+            hold that model's values, ``(*shape)``, and ``rows`` is None), or a sequence of such
+            views, one per model of a batch of ``k`` CPU models (then ``fields`` hold ``(k,
+            *shape)`` values, one row per model), or per-world torch views ``(num_worlds, *shape)``
+            (then ``fields`` hold ``(k, *shape)`` values for ``rows``).
         fields: Field name -> values (float64 tensors, cast to the destination dtype).
         rows: Worlds to write (torch destinations only); None writes all.
 
@@ -233,6 +235,14 @@ def write_model_fields(
         if isinstance(dst, np.ndarray):
             src = value if isinstance(value, np.ndarray) else value.detach().cpu().numpy()
             dst[...] = src.reshape(dst.shape)
+        elif isinstance(dst, (list, tuple)):
+            src = value if isinstance(value, np.ndarray) else value.detach().cpu().numpy()
+            if len(src) != len(dst):
+                raise ValueError(
+                    f"model field {name!r}: {len(src)} rows of values for {len(dst)} models"
+                )
+            for d, row in zip(dst, src, strict=True):
+                d[...] = row.reshape(d.shape)
         elif rows is None:
             dst.copy_(value.to(dst.dtype).reshape(dst.shape))
         else:

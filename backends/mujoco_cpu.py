@@ -217,14 +217,14 @@ class MujocoCpuBackend:
             env_ids = mask.nonzero().flatten().cpu()
             fields = {name: value[env_ids.to(value.device)] for name, value in fields.items()}
         ids = range(self.num_envs) if env_ids is None else env_ids.tolist()
-        # One conversion per field for the whole batch: per-env tensor->numpy calls dominate
-        # otherwise.
+        # One conversion per field for the whole batch, and one call over the envs' models: per-env
+        # tensor->numpy calls and per-env calls dominate otherwise (this runs at every step for the
+        # torque limits).
         batch = {name: value.detach().cpu().numpy() for name, value in fields.items()}
         views = {name: self._model_field_views(name) for name in batch}
-        for k, i in enumerate(ids):
-            write_model_fields(
-                {name: v[i] for name, v in views.items()}, {n: v[k] for n, v in batch.items()}
-            )
+        if env_ids is not None:
+            views = {name: [v[i] for i in ids] for name, v in views.items()}
+        write_model_fields(views, batch)
         if recompute:
             self.recompute_constants(ids)
 

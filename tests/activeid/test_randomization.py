@@ -253,6 +253,27 @@ def test_model_fields_map_sample_onto_mujoco_rows(
     assert torch.equal(f["dof_damping"][:, :6], torch.as_tensor(m.dof_damping[:6]).expand(n, -1))
 
 
+def test_write_model_fields_into_several_models_equals_one_by_one(robot: RobotModel) -> None:
+    """A batch written into a sequence of models at once (the CPU backend's path) gives each
+    model the fields that writing its own row gives; a row count that does not match the number
+    of models raises."""
+    sample = EmbodimentSampler(robot).sample(3, torch.Generator().manual_seed(1))
+    fields = sample.model_fields(robot)
+    batch = [copy.copy(robot.mjmodel) for _ in range(3)]
+    write_model_fields({k: [getattr(m, k) for m in batch] for k in fields}, fields)
+    for row, m in enumerate(batch):
+        alone = copy.copy(robot.mjmodel)
+        write_model_fields(
+            {k: getattr(alone, k) for k in fields}, {k: v[row] for k, v in fields.items()}
+        )
+        for k in fields:
+            assert np.array_equal(getattr(m, k), getattr(alone, k)), (row, k)
+    with pytest.raises(ValueError, match="3 rows of values for 2 models"):
+        write_model_fields(
+            {"body_mass": [m.body_mass for m in batch[:2]]}, {"body_mass": fields["body_mass"]}
+        )
+
+
 def test_apply_sample_equals_mjspec_rebuild(robot: RobotModel, samples: EmbodimentSample) -> None:
     """Writing a sample + ``mj_setConst`` equals rebuilding the scene with MjSpec from it.
 
