@@ -120,6 +120,16 @@ def _random_action_loop(
     return one
 
 
+def run_reset_path_once(env: LeggedEnv) -> None:
+    """One random-action step at which every env's episode ends (truncation), from a fresh reset:
+    the reset path then has run before any timing. With ``compile_step`` on the CPU, where a step
+    without a done env skips it, its functions are otherwise compiled (seconds) inside the first
+    timed steps that end an episode."""
+    td = env.reset()
+    env.step_count.fill_(env.max_episode_steps - 1)
+    env.step_and_maybe_reset(env.rand_action(td))
+
+
 def bench_env(env: LeggedEnv, steps: int, warmup: int, repeats: int) -> tuple[float, float]:
     """Env control steps per second, and episode ends per env step, of a random-action loop."""
     # Episode ends are summed on the device, so that counting them adds no host synchronization.
@@ -486,6 +496,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             compile_step=bool(comp),
             backend_options={"nconmax": ncon} if ncon else None,
         )
+        if comp:
+            run_reset_path_once(env)
         if args.count_ops and comp:
             print("  ops per step: not counted with compile_step (compiled code is not seen)")
         elif args.count_ops:
