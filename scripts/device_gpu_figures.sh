@@ -68,9 +68,12 @@
 # install 34, warm 23, autoreset 37, base 75, graph_policy (as fast_auto) 74, tests 90, gru (pad scan) 22,
 # uprofile 53, graphstep 33 (ninth session); sprofile 36, compile 98, train_graph_step 73, train_compile 129
 # (tenth session; compile and train_compile include ~50 s of inductor compilation).
-# Queue for the next machine (most informative first):
-#   1. TESTS_TIMEOUT=150 TESTS_K="graph_step_gives or graphed_call or robot_groups or compile_step" \
-#      bash scripts/device_gpu_figures.sh warm tests
+# A session's checkout is new, so its git-ignored .warp_cache/ is empty: the first machine of a session compiles
+# warp's kernels (`warm`, ~160 s on an H100), and `savecache` right after it lets a second machine of the same
+# session skip that. Budget a start at >= 330 s of device time; refused starts cost 90-180 s each.
+# Queue for the next machine (most informative first; none of it ran in the eleventh session, which got no machine):
+#   1. TESTS_TIMEOUT=200 TESTS_K="graph_step_gives or graphed_call or robot_groups or compile_step" \
+#      bash scripts/device_gpu_figures.sh warm savecache tests
 #      (a failed capture leaves the RNG usable; the two-graph multi-robot step is captured; robot-groups test)
 #   2. bash scripts/device_gpu_figures.sh base train_graph_step train_compile
 #      (four robots: graph_step now overlaps the robots' physics between its two graphs; base on the same machine)
