@@ -227,16 +227,17 @@ def write_model_fields(
 
     Raises:
         KeyError: When a field has no destination array.
+        ValueError: When a sequence of models gets a different number of rows of values.
     """
     for name, value in fields.items():
         if name not in arrays:
             raise KeyError(f"model field {name!r} has no destination; known: {sorted(arrays)}")
         dst = arrays[name]
-        if isinstance(dst, np.ndarray):
+        if isinstance(dst, (np.ndarray, list, tuple)):  # CPU models: one, or one per row
             src = value if isinstance(value, np.ndarray) else value.detach().cpu().numpy()
-            dst[...] = src.reshape(dst.shape)
-        elif isinstance(dst, (list, tuple)):
-            src = value if isinstance(value, np.ndarray) else value.detach().cpu().numpy()
+            if isinstance(dst, np.ndarray):
+                dst[...] = src.reshape(dst.shape)
+                continue
             if len(src) != len(dst):
                 raise ValueError(
                     f"model field {name!r}: {len(src)} rows of values for {len(dst)} models"
