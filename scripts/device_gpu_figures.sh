@@ -69,22 +69,22 @@
 # uprofile 53, graphstep 33 (ninth session); sprofile 36, compile 98, train_graph_step 73, train_compile 129
 # (tenth session; compile and train_compile include ~50 s of inductor compilation).
 # A session's checkout is new, so its git-ignored .warp_cache/ is empty: the first machine of a session compiles
-# warp's kernels (`warm`, ~160 s on an H100), and `savecache` right after it lets a second machine of the same
-# session skip that. Budget a start at >= 330 s of device time; refused starts cost 90-180 s each.
-# Queue for the next machine (most informative first; none of it ran in the eleventh session, which got no machine):
-#   1. TESTS_TIMEOUT=200 TESTS_K="graph_step_gives or graphed_call or robot_groups or compile_step" \
-#      bash scripts/device_gpu_figures.sh warm savecache tests
-#      (a failed capture leaves the RNG usable; the two-graph multi-robot step is captured; robot-groups test)
-#   2. bash scripts/device_gpu_figures.sh base train_graph_step train_compile
+# warp's kernels (`warm`: ~160 s on an H100, 84 s on the twelfth session's H200), and `savecache` right after it lets
+# a second machine of the same session skip that. Budget a start at >= 330 s of device time; refused starts cost
+# 90-180 s each. A machine can be taken back mid-call, and then nothing of that call comes back: keep calls short.
+# Queue for the next machine (most informative first). Done: the twelfth session's H200 passed the GPU tests of the
+# failed-capture recovery, the two-graph multi-robot graph_step, compile_step and robot_groups; its next call (item 1
+# below, with `memory`) was cut when the machine was taken back.
+#   1. bash scripts/device_gpu_figures.sh warm base train_graph_step train_compile
 #      (four robots: graph_step now overlaps the robots' physics between its two graphs; base on the same machine)
-#   3. COMPILE_ROBOTS=go2 COMPILE_FLAGS="--repeats 3 --steps 100" bash scripts/device_gpu_figures.sh compile
+#   2. COMPILE_ROBOTS=go2 COMPILE_FLAGS="--repeats 3 --steps 100" bash scripts/device_gpu_figures.sh compile
 #      (go2's 0.90 with repeats), then, in the next call, envfull (8192 and 16384 worlds; anymal_c t1 after)
-#   4. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan"
+#   3. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan"
 #      "update_cudagraph=true identifier.recurrent_backend=scan loss.robot_groups=true"
 #      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' \
 #      UPDATE_TIMEOUT=330 bash scripts/device_gpu_figures.sh update
-#   5. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism memory savecache
-#   6. bash scripts/device_gpu_figures.sh contactpool
+#   4. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism memory savecache
+#   5. bash scripts/device_gpu_figures.sh contactpool
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
