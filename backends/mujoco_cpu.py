@@ -247,9 +247,8 @@ class MujocoCpuBackend:
 
     def read_field(self, name: str) -> torch.Tensor:
         """``(N, *shape)`` a copy of one model field over all envs."""
-        return torch.from_numpy(
-            np.stack([getattr(m, name) for m in self.models]).astype(np.float64)
-        ).to(self.device)
+        values = np.stack(self._model_field_views(name)).astype(np.float64)
+        return torch.from_numpy(values).to(self.device)
 
     def get_state(self) -> dict[str, torch.Tensor]:
         """Full integration state ``(N, nstate)`` (``mjSTATE_INTEGRATION``) and model fields."""
