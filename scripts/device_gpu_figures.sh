@@ -74,7 +74,10 @@
 # 90-180 s each. A machine can be taken back mid-call, and then nothing of that call comes back: keep calls short.
 # Queue for the next machine (most informative first). Done: the twelfth session's H200 passed the GPU tests of the
 # failed-capture recovery, the two-graph multi-robot graph_step, compile_step and robot_groups; its next call
-# (`base train_graph_step memory`) was cut when the machine was taken back, and nothing of it came back.
+# (`base train_graph_step memory`) was cut when the machine was taken back, and nothing of it came back. The
+# thirteenth session got no machine (twelve refused starts). With a short budget, take item 0 first: it is a
+# target of issue 6 by itself and needs no `warm` (its warm-up iteration compiles what it uses).
+#   0. MEMORY_TIMEOUT=420 bash scripts/device_gpu_figures.sh memory   (8192 and 16384 envs: split and peak memory)
 #   1. bash scripts/device_gpu_figures.sh warm base train_graph_step train_compile
 #      (four robots: graph_step now overlaps the robots' physics between its two graphs; base on the same machine)
 #   2. COMPILE_ROBOTS=go2 COMPILE_FLAGS="--repeats 3 --steps 100" bash scripts/device_gpu_figures.sh compile
