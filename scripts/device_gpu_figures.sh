@@ -86,7 +86,7 @@
 #      "update_cudagraph=true identifier.recurrent_backend=scan loss.robot_groups=true"
 #      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' \
 #      UPDATE_TIMEOUT=330 bash scripts/device_gpu_figures.sh update
-#   4. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism memory savecache
+#   4. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism savecache
 #   5. bash scripts/device_gpu_figures.sh contactpool
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
