@@ -68,16 +68,19 @@
 # install 34, warm 23, autoreset 37, base 75, graph_policy (as fast_auto) 74, tests 90, gru (pad scan) 22,
 # uprofile 53, graphstep 33 (ninth session); sprofile 36, compile 98, train_graph_step 73, train_compile 129
 # (tenth session; compile and train_compile include ~50 s of inductor compilation).
-# A session's checkout is new, so its git-ignored .warp_cache/ is empty: the first machine of a session compiles
-# warp's kernels (`warm`: ~160 s on an H100, 84 s on the twelfth session's H200), and `savecache` right after it lets
-# a second machine of the same session skip that. Budget a start at >= 330 s of device time; refused starts cost
+# The git-ignored .warp_cache/ starts empty in a fresh checkout: the first machine compiles warp's kernels (`warm`:
+# ~160 s on an H100, 84 s on the twelfth session's H200), and `savecache` right after it lets a later machine skip
+# that. The twelfth to fourteenth sessions worked in one persisting checkout (its .whl_* folders stayed), so a cache
+# saved there would serve the next sessions too (H100 and H200 are both sm_90). Budget a start at >= 330 s of device time; refused starts cost
 # 90-180 s each. A machine can be taken back mid-call, and then nothing of that call comes back: keep calls short.
 # Queue for the next machine (most informative first). Done: the twelfth session's H200 passed the GPU tests of the
 # failed-capture recovery, the two-graph multi-robot graph_step, compile_step and robot_groups; its next call
 # (`base train_graph_step memory`) was cut when the machine was taken back, and nothing of it came back. The
-# thirteenth session got no machine (twelve refused starts). With a short budget, take item 0 first: it is a
-# target of issue 6 by itself and needs no `warm` (its warm-up iteration compiles what it uses).
-#   0. MEMORY_TIMEOUT=420 bash scripts/device_gpu_figures.sh memory   (8192 and 16384 envs: split and peak memory)
+# thirteenth and fourteenth sessions got no machine (twelve and eleven refused starts). With a short budget, take
+# item 0 first: it is a target of issue 6 by itself and needs no `warm` (its warm-up iteration compiles what it uses).
+# One env count per call, so that a take-back loses one of them only, and savecache after the first:
+#   0. MEMORY_ENVS=8192 MEMORY_TIMEOUT=330 bash scripts/device_gpu_figures.sh memory savecache, then in the next call
+#      MEMORY_ENVS=16384 MEMORY_TIMEOUT=400 bash scripts/device_gpu_figures.sh memory   (split and peak memory)
 #   1. bash scripts/device_gpu_figures.sh warm base train_graph_step train_compile
 #      (four robots: graph_step now overlaps the robots' physics between its two graphs; base on the same machine)
 #   2. COMPILE_ROBOTS=go2 COMPILE_FLAGS="--repeats 3 --steps 100" bash scripts/device_gpu_figures.sh compile
