@@ -71,8 +71,9 @@
 # The git-ignored .warp_cache/ starts empty in a fresh checkout: the first machine compiles warp's kernels (`warm`:
 # ~160 s on an H100, 84 s on the twelfth session's H200), and `savecache` right after it lets a later machine skip
 # that. The twelfth to fourteenth sessions worked in one persisting checkout (its .whl_* folders stayed), so a cache
-# saved there would serve the next sessions too (H100 and H200 are both sm_90). Budget a start at >= 330 s of device time; refused starts cost
-# 90-180 s each. A machine can be taken back mid-call, and then nothing of that call comes back: keep calls short.
+# saved there would serve the next sessions too (H100 and H200 are both sm_90). Budget a start at >= 330 s of device
+# time; refused starts cost 90-180 s each. A machine can be taken back mid-call, and then nothing of that call
+# comes back: keep calls short.
 # Queue for the next machine (most informative first). Done: the twelfth session's H200 passed the GPU tests of the
 # failed-capture recovery, the two-graph multi-robot graph_step, compile_step and robot_groups; its next call
 # (`base train_graph_step memory`) was cut when the machine was taken back, and nothing of it came back. The
