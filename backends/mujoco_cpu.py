@@ -247,7 +247,7 @@ class MujocoCpuBackend:
 
     def read_field(self, name: str) -> torch.Tensor:
         """``(N, *shape)`` a copy of one model field over all envs."""
-        values = np.stack(self._model_field_views(name)).astype(np.float64)
+        values = np.stack(self._model_field_views(name)).astype(np.float64, copy=False)
         return torch.from_numpy(values).to(self.device)
 
     def get_state(self) -> dict[str, torch.Tensor]:
