@@ -14,8 +14,8 @@ MuJoCo <-> Pinocchio conventions, all handled here:
 * **Tree.** Each robot body with a hinge gets one Pinocchio joint whose frame is the MuJoCo body
   frame translated to the joint anchor (``jnt_pos``). Bodies without a joint are welded: their
   inertia is added to the parent joint's. Joint order is MuJoCo's hinge order.
-* **Hinge axes** are ``JointModelRevoluteUnaligned`` with the MuJoCo axis (in the body frame); a
-  randomized axis replaces the joint model in place.
+* **Hinge axes** are ``JointModelRevoluteUnaligned`` with the nominal MuJoCo axis (in the body
+  frame); a randomized axis tilts the joint's placement instead, so no joint model is replaced.
 * **Free-flyer configuration.** MuJoCo ``qpos[3:7]`` is a quaternion ``w x y z``; Pinocchio's
   free-flyer uses ``x y z w``. (:func:`mujoco_to_pinocchio_qpos` converts.)
 * **Free-flyer velocity.** MuJoCo's free-joint ``qvel`` is (linear velocity in the world frame,
@@ -78,7 +78,7 @@ def matrix_to_xyzw(rot: torch.Tensor) -> torch.Tensor:
         ],
         -2,
     )
-    pivot = cand.diagonal(dim1=-2, dim2=-1).argmax(-1)
+    pivot = cand.diagonal(dim1=-2, dim2=-1).max(-1).indices  # argmax is slow on a strided view
     q = cand.gather(-2, pivot[..., None, None].expand(*pivot.shape, 1, 4))[..., 0, :]
     return q / q.norm(dim=-1, keepdim=True)
 
@@ -137,6 +137,7 @@ class GroundTruth:
         hinge_ids = [int(self.body_joint[robot.joint_body[k]]) for k in range(robot.num_joints)]
         if hinge_ids != list(range(2, 2 + robot.num_joints)):
             raise AssertionError("Pinocchio joint order must follow MuJoCo's hinge order")
+        self.welded_bodies = [b for b in range(1, nb) if self.body_hinge[b] < 0]
         self.model = model
         self.data = model.createData()
         self._body_quat = robot.nominal["body_quat"].numpy()
@@ -154,27 +155,28 @@ class GroundTruth:
         nominal axis and no joint model is replaced per sample.
         """
         robot = self.robot
-        nb = robot.num_bodies
+        n, nb = sample.batch_size[0], robot.num_bodies
         body_rot = torch.from_numpy(self._body_rot)
         jnt_pos = torch.from_numpy(self._jnt_pos)
         tilt = torch.from_numpy(_rotation_between(self._nominal_axis, sample.jnt_axis.numpy()))
-        eye = torch.eye(3, dtype=torch.float64).expand(sample.batch_size[0], 3, 3)
-        frame_r, frame_p = [eye], [torch.zeros_like(eye[..., 0])]
-        place_r, place_p = [None] * robot.num_joints, [None] * robot.num_joints
-        for b in range(1, nb):
+        untilt = tilt.transpose(-1, -2)
+        # Each body's frame in the frame of the Pinocchio joint carrying it, at zero joint angles:
+        # a hinge body's follows from its own joint alone, a welded body's from its parent's.
+        fr = torch.eye(3, dtype=torch.float64).repeat(n, nb, 1, 1)  # (N, B, 3, 3)
+        fp = torch.zeros(n, nb, 3, dtype=torch.float64)  # (N, B, 3)
+        hinge_body = torch.from_numpy(robot.joint_body)
+        fr[:, hinge_body] = untilt
+        fp[:, hinge_body] = -(untilt @ jnt_pos[:, :, None])[..., 0]
+        for b in self.welded_bodies:
             parent = int(robot.body_parent[b])
-            r = frame_r[parent] @ body_rot[b]
-            p = (frame_r[parent] @ sample.body_pos[:, b, :, None])[..., 0] + frame_p[parent]
-            k = int(self.body_hinge[b])
-            if k >= 0:
-                place_r[k] = r @ tilt[:, k]
-                place_p[k] = p + r @ jnt_pos[k]
-                frame_r.append(tilt[:, k].transpose(-1, -2))
-                frame_p.append(-(frame_r[-1] @ jnt_pos[k]))
-            else:
-                frame_r.append(r)
-                frame_p.append(p)
-        fr, fp = torch.stack(frame_r, 1), torch.stack(frame_p, 1)  # (N, B, 3, 3), (N, B, 3)
+            fp[:, b] = (fr[:, parent] @ sample.body_pos[:, b, :, None])[..., 0] + fp[:, parent]
+            fr[:, b] = fr[:, parent] @ body_rot[b]
+        # Joint placements in their parent joint's frame, all hinges at once.
+        parent = torch.from_numpy(robot.body_parent[robot.joint_body])
+        r = fr[:, parent] @ body_rot[hinge_body]
+        p = (fr[:, parent] @ sample.body_pos[:, hinge_body, :, None])[..., 0] + fp[:, parent]
+        place_r = r @ tilt
+        place_p = p + (r @ jnt_pos[:, :, None])[..., 0]
         # Dynamic parameters [m, m c, I_origin (xx, xy, yy, xz, yz, zz)] are linear, so the bodies
         # welded to one joint simply add up.
         rot = fr @ torch.from_numpy(self._iquat_rot)
@@ -194,9 +196,7 @@ class GroundTruth:
         )
         joint_params.index_add_(1, torch.from_numpy(self.body_joint), body_params)
         return {
-            "placement": torch.cat(
-                [torch.stack(place_p, 1), matrix_to_xyzw(torch.stack(place_r, 1))], -1
-            ).numpy(),
+            "placement": torch.cat([place_p, matrix_to_xyzw(place_r)], -1).numpy(),
             "params": joint_params.numpy(),
             "frame_r": fr.numpy(),
             "frame_p": fp.numpy(),
@@ -211,7 +211,7 @@ class GroundTruth:
             ``body_pos (N, B, 3)`` (body frames in the trunk frame).
         """
         pin, model, data = self.pin, self.model, self.data
-        n, nj = sample.batch_size[0], self.robot.num_joints
+        n = sample.batch_size[0]
         f = self._frames(sample)
         placement, params = f["placement"], f["params"]
         placements, inertias, from_params, to_se3 = (
@@ -227,17 +227,22 @@ class GroundTruth:
         com = np.empty((n, 3))
         inertia = np.empty((n, 3, 3))
         joint_h = np.empty((n, model.njoints, 4, 4))
+        # Per-item access to Pinocchio's vectors costs more than the item: map over rows, and read
+        # oMi through one tolist().
         for i in range(n):
+            for k, (se3, inertia_k) in enumerate(
+                zip(map(to_se3, placement[i]), map(from_params, params[i, 2:]), strict=True),
+                start=2,
+            ):
+                placements[k] = se3
+                inertias[k] = inertia_k
             inertias[1] = from_params(params[i, 1])
-            for k in range(nj):
-                placements[k + 2] = to_se3(placement[i, k])
-                inertias[k + 2] = from_params(params[i, k + 2])
             q[7:] = q_nom[i]
             pin.ccrba(model, data, q, zero_v)  # runs the forward kinematics too
             total_mass[i, 0] = data.Ig.mass
             com[i] = data.com[0]
             inertia[i] = data.Ig.inertia
-            joint_h[i] = [o.homogeneous for o in data.oMi]
+            joint_h[i] = [o.homogeneous for o in data.oMi.tolist()]
         h = joint_h[:, self.body_joint]  # (N, B, 4, 4)
         body_rot = h[..., :3, :3] @ f["frame_r"]
         body_pos = np.einsum("nbij,nbj->nbi", h[..., :3, :3], f["frame_p"]) + h[..., :3, 3]

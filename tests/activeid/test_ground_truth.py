@@ -9,6 +9,7 @@ Pinocchio must reproduce.
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -173,6 +174,67 @@ def test_pinocchio_state_conversion_matches_mujoco_com_velocity(
             d.cvel[trunk, :3], d.xpos[trunk] - d.subtree_com[0]
         )
         np.testing.assert_allclose(body_vel.linear, rot.T @ lin_world, atol=1e-10)
+
+
+_WELDED_MJCF = """<mujoco model="welded">
+  <compiler angle="radian"/>
+  <worldbody>
+    <body name="torso" pos="0 0 0.3">
+      <freejoint name="root"/>
+      <geom name="torso_geom" type="box" size="0.1 0.12 0.03" mass="2"/>
+      <body name="sensor_mount" pos="0.05 0 0.04" quat="0.9239 0 0.3827 0">
+        <geom name="mount_geom" type="box" size="0.02 0.03 0.01" pos="0.01 0 0" mass="0.2"/>
+      </body>
+      <body name="left_leg" pos="0 0.1 0">
+        <joint name="left_hip" axis="0 1 0" range="-1 1"/>
+        <geom name="left_thigh" type="capsule" fromto="0 0 0 0 0 -0.15" size="0.02" mass="0.3"/>
+        <body name="left_shin" pos="0 0 -0.15" quat="0.9659 0.2588 0 0">
+          <geom name="left_shin_geom" type="capsule" fromto="0 0 0 0 0 -0.1" size="0.015"
+                mass="0.1"/>
+          <body name="left_lower" pos="0 0 -0.1">
+            <joint name="left_knee" axis="1 0 0" pos="0 0 0.01" range="-1 1"/>
+            <geom name="left_foot" type="sphere" pos="0 0.01 -0.05" size="0.02" mass="0.05"/>
+          </body>
+        </body>
+      </body>
+      <body name="right_leg" pos="0 -0.1 0">
+        <joint name="right_hip" axis="0 1 0" range="-1 1"/>
+        <geom name="right_thigh" type="capsule" fromto="0 0 0 0 0 -0.2" size="0.02" mass="0.3"/>
+        <geom name="right_foot" type="sphere" pos="0 0 -0.2" size="0.025" mass="0.05"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="left_hip" joint="left_hip" ctrlrange="-5 5" ctrllimited="true"/>
+    <motor name="left_knee" joint="left_knee" ctrlrange="-5 5" ctrllimited="true"/>
+    <motor name="right_hip" joint="right_hip" ctrlrange="-5 5" ctrllimited="true"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def test_ground_truth_with_welded_bodies_matches_mujoco(tmp_path: Path) -> None:
+    """An MJCF robot with joint-less (welded) bodies, on the trunk and between two hinges: its
+    total mass, COM, composite inertia and body frames still equal MuJoCo's."""
+    path = tmp_path / "welded.xml"
+    path.write_text(_WELDED_MJCF)
+    robot = load_robot_model(
+        get_robot(str(path), foot_geoms=("left_foot", "right_foot"), max_torque=5.0)
+    )
+    ground_truth = GroundTruth(robot)
+    assert len(ground_truth.welded_bodies) == 2
+    samples = EmbodimentSampler(robot).sample(NUM_SAMPLES, torch.Generator().manual_seed(3))
+    truth = ground_truth.compute(samples)
+    trunk = int(robot.body_ids[0])
+    for i in range(NUM_SAMPLES):
+        m, d = _mujoco_at_nominal_pose(robot, samples, i)
+        assert _rel(truth["total_mass"][i, 0].item(), m.body_subtreemass[trunk]) < REL_TOL
+        assert _rel(truth["com"][i].numpy(), d.subtree_com[trunk]) < REL_TOL
+        assert _rel(truth["inertia"][i].numpy(), _crb_matrix(d.crb[trunk])) < REL_TOL
+        np.testing.assert_allclose(truth["body_pos"][i].numpy(), d.xpos[robot.body_ids], atol=1e-12)
+        np.testing.assert_allclose(
+            truth["body_rot"][i].numpy(), d.xmat[robot.body_ids].reshape(-1, 3, 3), atol=1e-12
+        )
 
 
 def test_quat_to_matrix_matches_mujoco() -> None:
