@@ -41,6 +41,9 @@ _MIN_PER_THREAD = 64
 
 _executor: ThreadPoolExecutor | None = None
 
+#: Read once: ``os.cpu_count()`` is a system call, and the step loop asks every control step.
+_CPU_COUNT = os.cpu_count() or 1
+
 
 def default_threads() -> int:
     """Threads per process for the per-env MuJoCo loops: ``OMP_NUM_THREADS`` where it is set (as
@@ -49,7 +52,7 @@ def default_threads() -> int:
     try:
         return max(1, int(os.environ.get("OMP_NUM_THREADS", "")))
     except ValueError:
-        return os.cpu_count() or 1
+        return _CPU_COUNT
 
 
 def _shared_executor() -> ThreadPoolExecutor:
@@ -57,7 +60,7 @@ def _shared_executor() -> ThreadPoolExecutor:
     a control step of a few envs)."""
     global _executor
     if _executor is None:
-        _executor = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="activeid-mujoco")
+        _executor = ThreadPoolExecutor(_CPU_COUNT, thread_name_prefix="activeid-mujoco")
     return _executor
 
 
@@ -82,10 +85,10 @@ def run_in_chunks(
         min_per_thread: Fewest rows worth a thread of their own (default ``_MIN_PER_THREAD``).
     """
     if threads is None:
-        threads = min(default_threads(), os.cpu_count() or 1)
+        threads = min(default_threads(), _CPU_COUNT)
     per_thread = _MIN_PER_THREAD if min_per_thread is None else min_per_thread
     threads = max(1, min(threads, n // max(1, per_thread)))
-    bounds = np.linspace(0, n, threads + 1).astype(int)
+    bounds = [n * k // threads for k in range(threads + 1)]
     chunks = [range(bounds[k], bounds[k + 1]) for k in range(threads)]
     if threads == 1:
         work(chunks[0], 0)

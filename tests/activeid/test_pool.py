@@ -175,7 +175,7 @@ def test_entries_computed_in_threads_equal_one_thread(monkeypatch) -> None:
     results = []
     for per_thread in (10**9, 4):  # one thread; then up to 6 (24 rows, 4 per thread)
         monkeypatch.setattr(mujoco_cpu, "_MIN_PER_THREAD", per_thread)
-        monkeypatch.setattr(mujoco_cpu.os, "cpu_count", lambda: 6)
+        monkeypatch.setattr(mujoco_cpu, "_CPU_COUNT", 6)
         monkeypatch.setattr(mujoco_cpu, "default_threads", lambda: 6)
         entries = embodiment_entries(robot, sample, GroundTruth(robot))
         backend = MujocoCpuBackend(robot.mjmodel, 24)
