@@ -112,7 +112,7 @@ class GroundTruth:
         nb = robot.num_bodies
         self.body_joint = np.zeros(nb, dtype=np.int64)  # Pinocchio joint id carrying each body
         joint_of_body = dict(zip(robot.joint_body.tolist(), range(robot.num_joints), strict=True))
-        self.body_hinge = np.full(nb, -1, dtype=np.int64)  # hinge index of each body or -1
+        self.welded_bodies: list[int] = []  # bodies without a hinge, parents first
         model = pin.Model()
         self.body_joint[0] = model.addJoint(
             0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "root"
@@ -121,7 +121,6 @@ class GroundTruth:
             parent = int(robot.body_parent[b])
             if b in joint_of_body:
                 k = joint_of_body[b]
-                self.body_hinge[b] = k
                 axis = robot.nominal["jnt_axis"][k].numpy()
                 jid = model.addJoint(
                     int(self.body_joint[parent]),
@@ -132,12 +131,12 @@ class GroundTruth:
                 self.body_joint[b] = jid
             else:
                 self.body_joint[b] = self.body_joint[parent]
+                self.welded_bodies.append(b)
         for j in range(1, model.njoints):
             model.appendBodyToJoint(j, pin.Inertia.Zero(), pin.SE3.Identity())
         hinge_ids = [int(self.body_joint[robot.joint_body[k]]) for k in range(robot.num_joints)]
         if hinge_ids != list(range(2, 2 + robot.num_joints)):
             raise AssertionError("Pinocchio joint order must follow MuJoCo's hinge order")
-        self.welded_bodies = [b for b in range(1, nb) if self.body_hinge[b] < 0]
         self.model = model
         self.data = model.createData()
         self._body_quat = robot.nominal["body_quat"].numpy()

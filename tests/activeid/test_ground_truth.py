@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDictBase
 
 from activeid.descriptions import (
     GENERAL_NORMALIZER,
@@ -94,10 +95,15 @@ def test_ground_truth_matches_mujoco_mass_com_inertia(
 
     MuJoCo's are ``body_subtreemass``, ``subtree_com`` and ``crb`` of the trunk.
     """
-    truth = ground_truth.compute(samples)
+    _assert_totals_match_mujoco(robot, samples, ground_truth.compute(samples))
+
+
+def _assert_totals_match_mujoco(
+    robot: RobotModel, samples: EmbodimentSample, truth: TensorDictBase
+) -> None:
     trunk = int(robot.body_ids[0])
     errors = np.zeros(3)
-    for i in range(NUM_SAMPLES):
+    for i in range(samples.batch_size[0]):
         m, d = _mujoco_at_nominal_pose(robot, samples, i)
         # crb of the trunk is the whole robot's inertia about the trunk's subtree COM.
         inertia = _crb_matrix(d.crb[trunk])
@@ -119,8 +125,13 @@ def test_ground_truth_body_placements_match_mujoco(
 
     The trunk is at the origin, so the trunk frame is the world frame.
     """
-    truth = ground_truth.compute(samples)
-    for i in range(NUM_SAMPLES):
+    _assert_body_frames_match_mujoco(robot, samples, ground_truth.compute(samples))
+
+
+def _assert_body_frames_match_mujoco(
+    robot: RobotModel, samples: EmbodimentSample, truth: TensorDictBase
+) -> None:
+    for i in range(samples.batch_size[0]):
         _, d = _mujoco_at_nominal_pose(robot, samples, i)
         np.testing.assert_allclose(truth["body_pos"][i].numpy(), d.xpos[robot.body_ids], atol=1e-12)
         np.testing.assert_allclose(
@@ -225,16 +236,8 @@ def test_ground_truth_with_welded_bodies_matches_mujoco(tmp_path: Path) -> None:
     assert len(ground_truth.welded_bodies) == 2
     samples = EmbodimentSampler(robot).sample(NUM_SAMPLES, torch.Generator().manual_seed(3))
     truth = ground_truth.compute(samples)
-    trunk = int(robot.body_ids[0])
-    for i in range(NUM_SAMPLES):
-        m, d = _mujoco_at_nominal_pose(robot, samples, i)
-        assert _rel(truth["total_mass"][i, 0].item(), m.body_subtreemass[trunk]) < REL_TOL
-        assert _rel(truth["com"][i].numpy(), d.subtree_com[trunk]) < REL_TOL
-        assert _rel(truth["inertia"][i].numpy(), _crb_matrix(d.crb[trunk])) < REL_TOL
-        np.testing.assert_allclose(truth["body_pos"][i].numpy(), d.xpos[robot.body_ids], atol=1e-12)
-        np.testing.assert_allclose(
-            truth["body_rot"][i].numpy(), d.xmat[robot.body_ids].reshape(-1, 3, 3), atol=1e-12
-        )
+    _assert_totals_match_mujoco(robot, samples, truth)
+    _assert_body_frames_match_mujoco(robot, samples, truth)
 
 
 def test_quat_to_matrix_matches_mujoco() -> None:
