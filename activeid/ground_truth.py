@@ -28,6 +28,7 @@ MuJoCo <-> Pinocchio conventions, all handled here:
 from __future__ import annotations
 
 import importlib.util
+from collections import deque
 
 import numpy as np
 import torch
@@ -145,6 +146,9 @@ class GroundTruth:
         self._jnt_pos = robot.nominal["jnt_pos"].numpy()
         axis = robot.nominal["jnt_axis"].numpy()
         self._nominal_axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+        self._hinge_body = torch.from_numpy(robot.joint_body)
+        self._hinge_parent = torch.from_numpy(robot.body_parent[robot.joint_body])
+        self._body_joint = torch.from_numpy(self.body_joint)
 
     def _frames(self, sample: EmbodimentSample) -> dict[str, np.ndarray]:
         """Batched (torch, over all N) joint placements, joint inertias and body frames.
@@ -161,24 +165,27 @@ class GroundTruth:
         untilt = tilt.transpose(-1, -2)
         # Each body's frame in the frame of the Pinocchio joint carrying it, at zero joint angles:
         # a hinge body's follows from its own joint alone, a welded body's from its parent's.
+        # index_select/index_copy_ and einsum against the per-body constants: advanced indexing and
+        # broadcast matmul over (N, B) are several times slower on the CPU.
+        hinge_body, parent = self._hinge_body, self._hinge_parent
         fr = torch.eye(3, dtype=torch.float64).repeat(n, nb, 1, 1)  # (N, B, 3, 3)
         fp = torch.zeros(n, nb, 3, dtype=torch.float64)  # (N, B, 3)
-        hinge_body = torch.from_numpy(robot.joint_body)
-        fr[:, hinge_body] = untilt
-        fp[:, hinge_body] = -(untilt @ jnt_pos[:, :, None])[..., 0]
+        fr.index_copy_(1, hinge_body, untilt)
+        fp.index_copy_(1, hinge_body, -(untilt @ jnt_pos[:, :, None])[..., 0])
         for b in self.welded_bodies:
-            parent = int(robot.body_parent[b])
-            fp[:, b] = (fr[:, parent] @ sample.body_pos[:, b, :, None])[..., 0] + fp[:, parent]
-            fr[:, b] = fr[:, parent] @ body_rot[b]
+            up = int(robot.body_parent[b])
+            fp[:, b] = (fr[:, up] @ sample.body_pos[:, b, :, None])[..., 0] + fp[:, up]
+            fr[:, b] = fr[:, up] @ body_rot[b]
         # Joint placements in their parent joint's frame, all hinges at once.
-        parent = torch.from_numpy(robot.body_parent[robot.joint_body])
-        r = fr[:, parent] @ body_rot[hinge_body]
-        p = (fr[:, parent] @ sample.body_pos[:, hinge_body, :, None])[..., 0] + fp[:, parent]
+        fr_parent = fr.index_select(1, parent)
+        r = torch.einsum("njab,jbc->njac", fr_parent, body_rot.index_select(0, hinge_body))
+        body_pos = sample.body_pos.index_select(1, hinge_body)
+        p = (fr_parent @ body_pos[..., None])[..., 0] + fp.index_select(1, parent)
         place_r = r @ tilt
         place_p = p + (r @ jnt_pos[:, :, None])[..., 0]
         # Dynamic parameters [m, m c, I_origin (xx, xy, yy, xz, yz, zz)] are linear, so the bodies
         # welded to one joint simply add up.
-        rot = fr @ torch.from_numpy(self._iquat_rot)
+        rot = torch.einsum("nbij,bjk->nbik", fr, torch.from_numpy(self._iquat_rot))
         i_com = (rot * sample.body_inertia[..., None, :]) @ rot.transpose(-1, -2)
         c = (fr @ sample.body_ipos[..., None])[..., 0] + fp
         mass = sample.body_mass
@@ -193,7 +200,7 @@ class GroundTruth:
         joint_params = torch.zeros(
             body_params.shape[0], self.model.njoints, 10, dtype=torch.float64
         )
-        joint_params.index_add_(1, torch.from_numpy(self.body_joint), body_params)
+        joint_params.index_add_(1, self._body_joint, body_params)
         return {
             "placement": torch.cat([place_p, matrix_to_xyzw(place_r)], -1).numpy(),
             "params": joint_params.numpy(),
@@ -213,12 +220,10 @@ class GroundTruth:
         n = sample.batch_size[0]
         f = self._frames(sample)
         placement, params = f["placement"], f["params"]
-        placements, inertias, from_params, to_se3 = (
-            model.jointPlacements,
-            model.inertias,
-            pin.Inertia.FromDynamicParameters,
-            pin.XYZQUATToSE3,
-        )
+        set_placement, set_inertia = model.jointPlacements.__setitem__, model.inertias.__setitem__
+        from_params, to_se3 = pin.Inertia.FromDynamicParameters, pin.XYZQUATToSE3
+        homogeneous = pin.SE3.homogeneous.fget
+        hinges = range(2, model.njoints)
         q_nom = sample.nominal_position.numpy()
         q = pin.neutral(model)
         zero_v = np.zeros(model.nv)
@@ -226,22 +231,20 @@ class GroundTruth:
         com = np.empty((n, 3))
         inertia = np.empty((n, 3, 3))
         joint_h = np.empty((n, model.njoints, 4, 4))
-        # Per-item access to Pinocchio's vectors costs more than the item: map over rows, and read
-        # oMi through one tolist().
+        # Per-item access to Pinocchio's vectors costs more than the item, so the loop body stays in
+        # C: setters and getters mapped over the rows (drained by a zero-length deque), and oMi read
+        # through one tolist().
         for i in range(n):
-            for k, (se3, inertia_k) in enumerate(
-                zip(map(to_se3, placement[i]), map(from_params, params[i, 2:]), strict=True),
-                start=2,
-            ):
-                placements[k] = se3
-                inertias[k] = inertia_k
-            inertias[1] = from_params(params[i, 1])
+            deque(map(set_placement, hinges, map(to_se3, placement[i])), maxlen=0)
+            deque(map(set_inertia, hinges, map(from_params, params[i, 2:])), maxlen=0)
+            set_inertia(1, from_params(params[i, 1]))
             q[7:] = q_nom[i]
             pin.ccrba(model, data, q, zero_v)  # runs the forward kinematics too
-            total_mass[i, 0] = data.Ig.mass
+            ig = data.Ig
+            total_mass[i, 0] = ig.mass
             com[i] = data.com[0]
-            inertia[i] = data.Ig.inertia
-            joint_h[i] = [o.homogeneous for o in data.oMi.tolist()]
+            inertia[i] = ig.inertia
+            joint_h[i] = list(map(homogeneous, data.oMi.tolist()))
         h = joint_h[:, self.body_joint]  # (N, B, 4, 4)
         body_rot = h[..., :3, :3] @ f["frame_r"]
         body_pos = np.einsum("nbij,nbj->nbi", h[..., :3, :3], f["frame_p"]) + h[..., :3, 3]
