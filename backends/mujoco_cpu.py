@@ -50,10 +50,8 @@ def default_threads() -> int:
     """Threads per process for the per-env MuJoCo loops: ``OMP_NUM_THREADS`` where it is set (as
     ``torchrun`` sets it to 1 for each of several processes sharing the cores), else the CPU
     count."""
-    try:
-        return max(1, int(os.environ.get("OMP_NUM_THREADS", "")))
-    except ValueError:
-        return _CPU_COUNT
+    value = os.environ.get("OMP_NUM_THREADS", "").strip()
+    return max(1, int(value)) if value.isdigit() else _CPU_COUNT
 
 
 def _shared_executor() -> ThreadPoolExecutor:

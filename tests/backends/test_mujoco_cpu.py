@@ -26,6 +26,18 @@ def test_run_in_chunks_covers_every_row_once_and_reraises() -> None:
         run_in_chunks(fail, 300, threads=3)
 
 
+@pytest.mark.parametrize(
+    ("value", "expected"), [("3", 3), (" 2 ", 2), ("0", 1), ("", None), ("four", None)]
+)
+def test_default_threads_follows_omp_num_threads(monkeypatch, value: str, expected) -> None:
+    """OMP_NUM_THREADS, at least 1, where it holds a count; the CPU count where it does not."""
+    monkeypatch.setattr(mujoco_cpu, "_CPU_COUNT", 7)
+    monkeypatch.setenv("OMP_NUM_THREADS", value)
+    assert mujoco_cpu.default_threads() == (7 if expected is None else expected)
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert mujoco_cpu.default_threads() == 7
+
+
 def test_threaded_steps_equal_one_thread(monkeypatch) -> None:
     """20 control steps of 12 envs under random targets, bitwise the same in 1 and 6 threads."""
     robot = load_robot_model(get_robot("go2"))
