@@ -141,24 +141,38 @@ _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX = 2, 3, 4, 5, 6  # mjtGeom values
 def _geom_world_half_extents(
     geom_type: torch.Tensor, size: torch.Tensor, rot: torch.Tensor
 ) -> torch.Tensor:
-    """Half extents ``(N, G, 3)`` along the trunk axes of primitive geoms with orientation ``rot``.
+    """Half extents ``(N, G, 3)`` along the trunk axes of primitive geoms of types ``geom_type``
+    ``(G,)``, sizes ``size`` ``(N, G, 3)`` and orientations ``rot`` ``(N, G, 3, 3)``.
 
     This is each geom's exact axis-aligned bounding box (its support function along the axes),
     not the box around the geom's own bounding box: rotating ``[r, r, r]`` would overestimate a
     sphere's extent by up to ``(sqrt(3) - 1) r``, which lifted the spawn height of robots with
     rotated foot spheres (MuJoCo size convention: sphere ``r``; capsule, cylinder ``r, h``).
+    Each type's formula runs on that type's geoms only.
     """
+    ext = torch.empty(size.shape, dtype=size.dtype, device=size.device)
+    for kind in geom_type.unique().tolist():
+        idx = (geom_type == kind).nonzero()[:, 0].to(size.device)
+        ext.index_copy_(
+            1, idx, _half_extents(kind, size.index_select(1, idx), rot.index_select(1, idx))
+        )
+    return ext
+
+
+def _half_extents(kind: int, size: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+    """:func:`_geom_world_half_extents` of geoms all of one type ``kind`` (boxes for any type
+    without its own formula)."""
     r, h = size[..., 0:1], size[..., 1:2]
-    axis = rot[..., :, 2]  # (N, G, 3) the geom's z axis
-    box = torch.einsum("ngab,ngb->nga", rot.abs(), size)
-    ellipsoid = torch.einsum("ngab,ngb->nga", rot * rot, size * size).sqrt()
-    capsule = axis.abs() * h + r
-    cylinder = axis.abs() * h + r * (1.0 - axis * axis).clamp_min(0.0).sqrt()
-    t = geom_type.expand(size.shape[:-1])[..., None]
-    ext = torch.where(t == _ELLIPSOID, ellipsoid, box)
-    ext = torch.where(t == _CYLINDER, cylinder, ext)
-    ext = torch.where(t == _CAPSULE, capsule, ext)
-    return torch.where(t == _SPHERE, r.expand_as(box), ext)
+    if kind == _SPHERE:
+        return r.expand(size.shape)
+    if kind in (_CAPSULE, _CYLINDER):
+        axis = rot[..., :, 2]  # (N, G, 3) the geom's z axis
+        if kind == _CAPSULE:
+            return axis.abs() * h + r
+        return axis.abs() * h + r * (1.0 - axis * axis).clamp_min(0.0).sqrt()
+    if kind == _ELLIPSOID:
+        return torch.einsum("ngab,ngb->nga", rot * rot, size * size).sqrt()
+    return torch.einsum("ngab,ngb->nga", rot.abs(), size)
 
 
 def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
@@ -204,22 +218,24 @@ def describe(robot: "RobotModel", sample: "EmbodimentSample", truth: "TensorDict
         The :class:`Descriptions` (float64).
     """
     body_rot, body_pos = truth["body_rot"], truth["body_pos"]  # (N, B, 3, 3), (N, B, 3)
+    # index_select and einsum against per-body constants: advanced indexing and broadcast matmul
+    # over (N, B) cost several times more on the CPU.
     jb = torch.as_tensor(robot.joint_body)
-    rot_j, pos_j = body_rot[:, jb], body_pos[:, jb]
+    rot_j, pos_j = body_rot.index_select(1, jb), body_pos.index_select(1, jb)
     jnt_pos = robot.nominal["jnt_pos"]
     anchor = pos_j + torch.einsum("njab,jb->nja", rot_j, jnt_pos)
     axis = torch.einsum("njab,njb->nja", rot_j, sample.jnt_axis)
     axis = axis / axis.norm(dim=-1, keepdim=True)
-    com = pos_j + torch.einsum("njab,njb->nja", rot_j, sample.body_ipos[:, jb])
+    com = pos_j + torch.einsum("njab,njb->nja", rot_j, sample.body_ipos.index_select(1, jb))
     n, nj = anchor.shape[:2]
     children = torch.as_tensor(robot.num_children, dtype=torch.float64).expand(n, nj)
     joint = torch.cat(
         [
             anchor,
             axis,
-            sample.body_mass[:, jb, None],
+            sample.body_mass.index_select(1, jb)[..., None],
             com,
-            sample.body_inertia[:, jb],
+            sample.body_inertia.index_select(1, jb),
             children[..., None],
             sample.nominal_position[..., None],
             sample.max_torque[..., None],
@@ -233,14 +249,19 @@ def describe(robot: "RobotModel", sample: "EmbodimentSample", truth: "TensorDict
         dim=-1,
     )
 
-    collider = torch.as_tensor(robot.geom_is_collider)
-    gb = torch.as_tensor(robot.geom_body)[collider]
-    g_rot = body_rot[:, gb] @ _quat_to_matrix(robot.nominal["geom_quat"][collider])
-    g_pos = body_pos[:, gb] + torch.einsum(
-        "ngab,ngb->nga", body_rot[:, gb], sample.geom_pos[:, collider]
+    collider = torch.as_tensor(robot.geom_is_collider).nonzero()[:, 0]
+    gb = torch.as_tensor(robot.geom_body).index_select(0, collider)
+    rot_g = body_rot.index_select(1, gb)
+    g_rot = torch.einsum(
+        "ngab,gbc->ngac", rot_g, _quat_to_matrix(robot.nominal["geom_quat"][collider])
+    )
+    g_pos = body_pos.index_select(1, gb) + torch.einsum(
+        "ngab,ngb->nga", rot_g, sample.geom_pos.index_select(1, collider)
     )
     geom_type = robot.nominal["geom_type"][collider]
-    world_ext = _geom_world_half_extents(geom_type, sample.geom_size[:, collider], g_rot)
+    world_ext = _geom_world_half_extents(
+        geom_type, sample.geom_size.index_select(1, collider), g_rot
+    )
     lo = torch.cat([(g_pos - world_ext), anchor], dim=1).amin(dim=1)
     hi = torch.cat([(g_pos + world_ext), anchor], dim=1).amax(dim=1)
     general = torch.cat(
