@@ -197,8 +197,7 @@ class MujocoCpuBackend:
                 d_ctrl, d_qpos, d_qvel, d_force, warnings = views[i]
                 d_ctrl[:] = ctrl_np[i]
                 before = _bad_state_count(warnings)
-                for _ in range(n_substeps):
-                    step(m, d)
+                step(m, d, n_substeps)  # one call: fewer GIL hand-overs between the threads
                 self._qpos[i], self._qvel[i], self._force[i] = d_qpos, d_qvel, d_force
                 if _bad_state_count(warnings) != before:
                     self._qpos[i] = np.nan

@@ -256,8 +256,7 @@ def bench_cpu_rollout(
         ctrl = targets[k[0]]
         for i, (m, d) in enumerate(zip(models, loop_datas, strict=True)):
             d.ctrl[:] = ctrl[i]
-            for _ in range(SUBSTEPS):
-                mujoco.mj_step(m, d)
+            mujoco.mj_step(m, d, SUBSTEPS)
         k[0] += 1
 
     t_loop = _timed(loop, steps, 2, torch.device("cpu"), repeats, setup_loop)
