@@ -4,11 +4,10 @@ one thread per core.
 Per-env models are what make per-env embodiments possible on the C engine (an ``MjModel`` holds
 one embodiment). Each control step copies the targets into every ``MjData`` and makes one
 ``mj_step`` call per env with ``nstep = n_substeps``; state is then gathered into float64 torch
-tensors. MuJoCo releases
-the GIL inside ``mj_step`` and ``mj_setConst``, so chunks of envs run in parallel threads
-(:func:`run_in_chunks`; on the 2-core CI machine 1.1-1.2x for Go2 and 1.4-1.5x for G1 at 64-256
-envs, ``mj_setConst`` 1.5-1.8x); each env's results do not depend on the thread count. The
-benchmark ``benchmarks/env_throughput.py`` compares this loop with ``mujoco.rollout`` (threads).
+tensors. MuJoCo releases the GIL inside ``mj_step`` and ``mj_setConst``, so chunks of envs run
+in parallel threads (:func:`run_in_chunks`; on the 2-core CI machine 1.1-1.2x for Go2 and
+1.4-1.5x for G1 at 64-256 envs, ``mj_setConst`` 1.5-1.8x); each env's results do not depend on
+the thread count. The benchmark ``benchmarks/env_throughput.py`` compares this loop with ``mujoco.rollout`` (threads).
 
 MuJoCo quietly resets an ``MjData`` whose ``qpos``/``qvel``/``qacc`` became non-finite or huge
 (warnings ``mjWARN_BADQPOS/BADQVEL/BADQACC``). So that the env sees and counts such a divergence
