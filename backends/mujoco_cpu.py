@@ -7,7 +7,8 @@ one embodiment). Each control step copies the targets into every ``MjData`` and 
 tensors. MuJoCo releases the GIL inside ``mj_step`` and ``mj_setConst``, so chunks of envs run
 in parallel threads (:func:`run_in_chunks`; on the 2-core CI machine 1.1-1.2x for Go2 and
 1.4-1.5x for G1 at 64-256 envs, ``mj_setConst`` 1.5-1.8x); each env's results do not depend on
-the thread count. The benchmark ``benchmarks/env_throughput.py`` compares this loop with ``mujoco.rollout`` (threads).
+the thread count. The benchmark ``benchmarks/env_throughput.py`` compares this loop with
+``mujoco.rollout`` (threads).
 
 MuJoCo quietly resets an ``MjData`` whose ``qpos``/``qvel``/``qacc`` became non-finite or huge
 (warnings ``mjWARN_BADQPOS/BADQVEL/BADQACC``). So that the env sees and counts such a divergence
