@@ -24,6 +24,7 @@ from activeid.descriptions import (
     JOINT_FIELDS,
     JOINT_NORMALIZER,
     JOINT_SLICES,
+    Descriptions,
     describe,
 )
 from activeid.randomization import EmbodimentSample, EmbodimentSampler, write_model_fields
@@ -195,6 +196,8 @@ _WELDED_MJCF = """<mujoco model="welded">
       <geom name="torso_geom" type="box" size="0.1 0.12 0.03" mass="2"/>
       <body name="sensor_mount" pos="0.05 0 0.04" quat="0.9239 0 0.3827 0">
         <geom name="mount_geom" type="box" size="0.02 0.03 0.01" pos="0.01 0 0" mass="0.2"/>
+        <geom name="mount_lens" type="ellipsoid" size="0.02 0.01 0.015" pos="0 0 0.01"
+              quat="0.9659 0 0 0.2588" mass="0.05"/>
       </body>
       <body name="left_leg" pos="0 0.1 0">
         <joint name="left_hip" axis="0 1 0" range="-1 1"/>
@@ -211,6 +214,8 @@ _WELDED_MJCF = """<mujoco model="welded">
       <body name="right_leg" pos="0 -0.1 0">
         <joint name="right_hip" axis="0 1 0" range="-1 1"/>
         <geom name="right_thigh" type="capsule" fromto="0 0 0 0 0 -0.2" size="0.02" mass="0.3"/>
+        <geom name="right_motor" type="cylinder" size="0.03 0.015" quat="0.7071 0.7071 0 0"
+              mass="0.1"/>
         <geom name="right_foot" type="sphere" pos="0 0 -0.2" size="0.025" mass="0.05"/>
       </body>
     </body>
@@ -225,8 +230,9 @@ _WELDED_MJCF = """<mujoco model="welded">
 
 
 def test_ground_truth_with_welded_bodies_matches_mujoco(tmp_path: Path) -> None:
-    """An MJCF robot with joint-less (welded) bodies, on the trunk and between two hinges: its
-    total mass, COM, composite inertia and body frames still equal MuJoCo's."""
+    """An MJCF robot with joint-less (welded) bodies, on the trunk and between two hinges, and
+    colliders of all five primitive types: its total mass, COM, composite inertia, body frames
+    and descriptions (anchors, axes, COMs, geometric bounds) still equal MuJoCo's."""
     path = tmp_path / "welded.xml"
     path.write_text(_WELDED_MJCF)
     robot = load_robot_model(
@@ -238,6 +244,9 @@ def test_ground_truth_with_welded_bodies_matches_mujoco(tmp_path: Path) -> None:
     truth = ground_truth.compute(samples)
     _assert_totals_match_mujoco(robot, samples, truth)
     _assert_body_frames_match_mujoco(robot, samples, truth)
+    kinds = set(robot.nominal["geom_type"][torch.as_tensor(robot.geom_is_collider)].tolist())
+    assert kinds == {2, 3, 4, 5, 6}  # sphere, capsule, ellipsoid, cylinder, box
+    _assert_descriptions_match_mujoco(robot, samples, describe(robot, samples, truth))
 
 
 def test_quat_to_matrix_matches_mujoco() -> None:
@@ -323,9 +332,16 @@ def test_describe_matches_mujoco_geometry(
     Joint anchors, unit axes and link COMs equal ``xanchor``, ``xaxis`` and ``xipos``; spawn height
     and dimensions equal the exact bounds of the collision geoms and joint anchors.
     """
-    desc = describe(robot, samples, ground_truth.compute(samples))
+    _assert_descriptions_match_mujoco(
+        robot, samples, describe(robot, samples, ground_truth.compute(samples))
+    )
+
+
+def _assert_descriptions_match_mujoco(
+    robot: RobotModel, samples: EmbodimentSample, desc: Descriptions
+) -> None:
     colliders = robot.geom_ids[robot.geom_is_collider]
-    for i in range(NUM_SAMPLES):
+    for i in range(samples.batch_size[0]):
         m, d = _mujoco_at_nominal_pose(robot, samples, i)
         joint = desc.joint[i].numpy()
         axis = joint[:, JOINT_SLICES["axis"]]
