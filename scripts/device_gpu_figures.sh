@@ -70,14 +70,14 @@
 # (tenth session; compile and train_compile include ~50 s of inductor compilation).
 # The git-ignored .warp_cache/ starts empty in a fresh checkout: the first machine compiles warp's kernels (`warm`:
 # ~160 s on an H100, 84 s on the twelfth session's H200), and `savecache` right after it lets a later machine skip
-# that. The twelfth to fifteenth sessions worked in one persisting checkout (its .whl_* folders stayed), so a cache
+# that. The twelfth to sixteenth sessions worked in one persisting checkout (its .whl_* folders stayed), so a cache
 # saved there would serve the next sessions too (H100 and H200 are both sm_90). Budget a start at >= 330 s of device
-# time; refused starts cost 90-180 s each. A machine can be taken back mid-call, and then nothing of that call
-# comes back: keep calls short.
+# time (item 0 needs ~800 s in all: start, the wheel calls, install, its 330 s); refused starts cost 90-180 s
+# each. A machine can be taken back mid-call, and then nothing of that call comes back: keep calls short.
 # Queue for the next machine (most informative first). Done: the twelfth session's H200 passed the GPU tests of the
 # failed-capture recovery, the two-graph multi-robot graph_step, compile_step and robot_groups; its next call
 # (`base train_graph_step memory`) was cut when the machine was taken back, and nothing of it came back. The
-# thirteenth to fifteenth sessions got no machine (12, 13 and 11 refused starts). With a short budget, take
+# thirteenth to sixteenth sessions got no machine (12, 13, 11 and 10 refused starts). With a short budget, take
 # item 0 first: it is a target of issue 6 by itself and needs no `warm` (its warm-up iteration compiles what it uses).
 # One env count per call, so that a take-back loses one of them only, and savecache after the first:
 #   0. MEMORY_ENVS=8192 MEMORY_TIMEOUT=330 bash scripts/device_gpu_figures.sh memory savecache, then in the next call
