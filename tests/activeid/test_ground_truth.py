@@ -245,7 +245,8 @@ def test_ground_truth_with_welded_bodies_matches_mujoco(tmp_path: Path) -> None:
     _assert_totals_match_mujoco(robot, samples, truth)
     _assert_body_frames_match_mujoco(robot, samples, truth)
     kinds = set(robot.nominal["geom_type"][torch.as_tensor(robot.geom_is_collider)].tolist())
-    assert kinds == {2, 3, 4, 5, 6}  # sphere, capsule, ellipsoid, cylinder, box
+    primitives = ("SPHERE", "CAPSULE", "ELLIPSOID", "CYLINDER", "BOX")
+    assert kinds == {int(getattr(mujoco.mjtGeom, f"mjGEOM_{t}")) for t in primitives}
     _assert_descriptions_match_mujoco(robot, samples, describe(robot, samples, truth))
 
 
