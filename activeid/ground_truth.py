@@ -179,8 +179,8 @@ class GroundTruth:
         # Joint placements in their parent joint's frame, all hinges at once.
         fr_parent = fr.index_select(1, parent)
         r = torch.einsum("njab,jbc->njac", fr_parent, body_rot.index_select(0, hinge_body))
-        body_pos = sample.body_pos.index_select(1, hinge_body)
-        p = (fr_parent @ body_pos[..., None])[..., 0] + fp.index_select(1, parent)
+        hinge_pos = sample.body_pos.index_select(1, hinge_body)
+        p = (fr_parent @ hinge_pos[..., None])[..., 0] + fp.index_select(1, parent)
         place_r = r @ tilt
         place_p = p + (r @ jnt_pos[:, :, None])[..., 0]
         # Dynamic parameters [m, m c, I_origin (xx, xy, yy, xz, yz, zz)] are linear, so the bodies
