@@ -29,7 +29,9 @@ def test_run_in_chunks_covers_every_row_once_and_reraises() -> None:
 @pytest.mark.parametrize(
     ("value", "expected"), [("3", 3), (" 2 ", 2), ("0", 1), ("", None), ("four", None)]
 )
-def test_default_threads_follows_omp_num_threads(monkeypatch, value: str, expected) -> None:
+def test_default_threads_follows_omp_num_threads(
+    monkeypatch, value: str, expected: int | None
+) -> None:
     """OMP_NUM_THREADS, at least 1, where it holds a count; the CPU count where it does not."""
     monkeypatch.setattr(mujoco_cpu, "_CPU_COUNT", 7)
     monkeypatch.setenv("OMP_NUM_THREADS", value)
