@@ -273,6 +273,10 @@ class LeggedEnv(EnvBase):
         self._side_streams: list[torch.cuda.Stream] | None = None
         #: Per robot block: the device part of its pool reset (a CUDA graph with graph_resets).
         self._pool_writers: dict[int, Callable[..., tuple[torch.Tensor, torch.Tensor]]] = {}
+        #: Pool resets of the reset rows only (:meth:`_reset_pool_rows_on_cpu`) instead of the
+        #: full-batch masked path that CUDA graphs need (and compile_step compiles, so that the
+        #: CPU tests cover what CUDA runs); the same values either way.
+        self._row_pool_resets = self.device.type == "cpu" and not cfg.compile_step
         #: With graph_step: the step function, replayed as a CUDA graph on CUDA (built at the
         #: first step).
         self._step_graph: Callable[..., tuple[TensorDictBase, TensorDictBase]] | None = None
@@ -561,16 +565,17 @@ class LeggedEnv(EnvBase):
     ) -> None:
         """Give the masked rows of ``block`` (``mask``: ``(n_r,)`` bool) pool embodiments and put
         them at their nominal pose: full-batch gathers and ``torch.where``, no host sync (one
-        CUDA-graph replay with ``graph_resets``). ``draw``: :meth:`_pool_draw`'s values, made
+        CUDA-graph replay with ``graph_resets``); on the CPU, :meth:`_reset_pool_rows_on_cpu`
+        instead. ``draw``: :meth:`_pool_draw`'s values, made
         beforehand by a caller that is itself being captured (``graph_step``); None: drawn
         here."""
+        index, noise = draw if draw is not None else self._pool_draw(block)
+        if self._row_pool_resets:
+            self._reset_pool_rows_on_cpu(block, mask.nonzero().flatten(), index, noise)
+            return
         plain = self._pool_rows_writer(block)
-        if draw is not None:  # inside the step's own capture: no graph of its own
-            index, noise = draw
-            write = plain
-        else:
-            index, noise = self._pool_draw(block)
-            write = self._pool_writers.get(id(block))
+        # Inside the step's own capture (draws given), the reset gets no graph of its own.
+        write = plain if draw is not None else self._pool_writers.get(id(block))
         if write is None:
             write = plain
             if self.cfg.graph_resets and self.device.type == "cuda":
@@ -592,6 +597,32 @@ class LeggedEnv(EnvBase):
             write = self._pool_writers[id(block)] = plain
             qpos, qvel = write(mask, index, noise)
         block.backend.reset(mask.to(block.backend.device), qpos, qvel)
+
+    def _reset_pool_rows_on_cpu(
+        self, block: _RobotBlock, local: torch.Tensor, index: torch.Tensor, noise: torch.Tensor
+    ) -> None:
+        """:meth:`_reset_from_pool` on the CPU, where reading the mask costs nothing: only the
+        ``local`` rows (``(k,)`` int64) are gathered, stored and written, with their share of the
+        full-block draws ``index``, ``noise``, so the values equal the full-batch path's (256 t1
+        envs: the gathers and masked writes over every row were ~5 ms of a ~70 ms step)."""
+        if local.numel() == 0:
+            return
+        e = block.pool.gather(index[local])
+        self._store_targets(block, e, local=local)
+        sim = block.backend
+        fields = {k.removeprefix("field."): v for k, v in e.items() if k.startswith("field.")}
+        sim.write_fields(fields, env_ids=local.to(sim.device), recompute=False)
+        qpos, qvel = self._nominal_state(
+            block,
+            local,
+            e["q_nominal"],
+            e["jnt_range"],
+            e["spawn_height"],
+            noise[local] if noise.numel() else noise,
+        )
+        mask = torch.zeros(sim.num_envs, dtype=torch.bool, device=sim.device)
+        mask[local.to(sim.device)] = True
+        sim.reset(mask, qpos, qvel)
 
     def _pool_rows_writer(self, block: _RobotBlock) -> Callable[..., tuple[torch.Tensor, ...]]:
         """:meth:`_write_pool_rows` of ``block``. With ``compile_step`` it is compiled whole where

@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDictBase
 
 from activeid.factory import make_env
 from activeid.pool import DERIVED_FIELDS
@@ -124,6 +125,39 @@ def test_pool_refresh_replaces_entries_and_state_resumes_exactly() -> None:
     assert torch.equal(first, roll())
 
 
+def _roll_with_partial_resets(env, actions: list[torch.Tensor]) -> TensorDictBase:  # noqa: ANN001
+    """``env``'s steps under ``actions``, with every third step followed by a reset of changing
+    rows (of 4 envs); the stacked ``"next"`` entries."""
+    td, out = env.reset(), []
+    for k, a in enumerate(actions):
+        td["action"] = a
+        step, td = env.step_and_maybe_reset(td)
+        out.append(step["next"].clone())
+        if k % 3 == 2:
+            j = k // 3
+            mask = torch.tensor([[j % 2 == 1], [j % 3 == 0], [False], [j % 3 == 1]])
+            td = env.reset(td.set("_reset", mask))
+    return torch.stack(out)
+
+
+def test_cpu_row_resets_equal_the_full_batch_masked_path() -> None:
+    """The CPU's pool resets of the reset rows only give bit for bit the rollout of the
+    full-batch masked path (the one CUDA runs, and captures as graphs): partial resets of
+    changing rows, and auto-resets."""
+    gen = torch.Generator().manual_seed(4)
+    actions = [torch.rand(4, 23, generator=gen) * 2 - 1 for _ in range(24)]
+    for auto_reset in (False, True):
+        rows, full = (_pool_env(seed=2, auto_reset=auto_reset) for _ in range(2))
+        full._row_pool_resets = False
+        a, b = (_roll_with_partial_resets(env, actions) for env in (rows, full))
+        for key in a.keys(True, True):
+            assert torch.equal(a[key], b[key]), (auto_reset, key)
+        for x, y in zip(rows.blocks, full.blocks, strict=True):
+            for m, n in zip(x.backend.models, y.backend.models, strict=True):
+                np.testing.assert_array_equal(m.body_mass, n.body_mass)
+                np.testing.assert_array_equal(m.dof_armature, n.dof_armature)
+
+
 @pytest.mark.warp
 def test_pool_on_warp_cpu_device_gives_finite_rollout() -> None:
     """The warp backend takes pool resets through its masked field write (warp on the CPU
@@ -142,6 +176,8 @@ def test_failed_reset_capture_falls_back_to_the_eager_reset() -> None:
     env ends up exactly as one that never tried."""
     envs = [make_env(robots=("go2",), num_envs=4, seed=5, pool_size=8) for _ in range(2)]
     tried, plain = envs
+    for env in envs:  # the full-batch reset path, the one CUDA graphs capture
+        env._row_pool_resets = False
     block = tried.blocks[0]
 
     def failing_capture(*args):
