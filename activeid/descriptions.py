@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 
 import torch
 
+from activeid.ground_truth import quat_to_matrix
+
 #: Joint-level fields in order: (name, width, offset, scale, unit).
 JOINT_FIELDS: tuple[tuple[str, int, float, float, str], ...] = (
     ("position", 3, 0.0, 0.5, "m"),
@@ -175,18 +177,6 @@ def _half_extents(kind: int, size: torch.Tensor, rot: torch.Tensor) -> torch.Ten
     return torch.einsum("ngab,ngb->nga", rot.abs(), size)
 
 
-def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-
-
 @dataclass(frozen=True)
 class Descriptions:
     """Physical-unit descriptions of a batch of embodiments.
@@ -253,7 +243,7 @@ def describe(robot: "RobotModel", sample: "EmbodimentSample", truth: "TensorDict
     gb = torch.as_tensor(robot.geom_body).index_select(0, collider)
     rot_g = body_rot.index_select(1, gb)
     g_rot = torch.einsum(
-        "ngab,gbc->ngac", rot_g, _quat_to_matrix(robot.nominal["geom_quat"][collider])
+        "ngab,gbc->ngac", rot_g, quat_to_matrix(robot.nominal["geom_quat"][collider])
     )
     g_pos = body_pos.index_select(1, gb) + torch.einsum(
         "ngab,ngb->nga", rot_g, sample.geom_pos.index_select(1, collider)

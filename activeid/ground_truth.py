@@ -48,16 +48,18 @@ def _pin():  # noqa: ANN202
     return pinocchio
 
 
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+def quat_to_matrix(q: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
     """Rotation matrix ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` in MuJoCo order
-    ``w x y z``."""
-    q = np.asarray(q, dtype=np.float64)
+    ``w x y z``: a float64 array for array-likes, a tensor of ``q``'s dtype for a tensor."""
+    xp = torch if isinstance(q, torch.Tensor) else np
+    if xp is np:
+        q = np.asarray(q, dtype=np.float64)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack(
+    return xp.stack(
         [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+            xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
         ],
         -2,
     )

@@ -251,14 +251,18 @@ def test_ground_truth_with_welded_bodies_matches_mujoco(tmp_path: Path) -> None:
 
 
 def test_quat_to_matrix_matches_mujoco() -> None:
-    """quat_to_matrix (w x y z) agrees with ``mju_quat2Mat`` for random unit quaternions."""
+    """quat_to_matrix (w x y z) agrees with ``mju_quat2Mat`` for random unit quaternions, on
+    arrays and (batched) on tensors."""
     rng = np.random.default_rng(0)
-    for _ in range(10):
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)
+    quats = rng.normal(size=(10, 4))
+    quats /= np.linalg.norm(quats, axis=-1, keepdims=True)
+    batch = quat_to_matrix(torch.from_numpy(quats))
+    assert isinstance(batch, torch.Tensor) and batch.dtype == torch.float64
+    for q, from_tensor in zip(quats, batch, strict=True):
         expected = np.zeros(9)
         mujoco.mju_quat2Mat(expected, q)
         np.testing.assert_allclose(quat_to_matrix(q), expected.reshape(3, 3), atol=1e-15)
+        np.testing.assert_allclose(from_tensor.numpy(), expected.reshape(3, 3), atol=1e-15)
 
 
 def test_matrix_to_xyzw_matches_mujoco_for_every_pivot() -> None:
