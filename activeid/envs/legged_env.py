@@ -566,9 +566,8 @@ class LeggedEnv(EnvBase):
         """Give the masked rows of ``block`` (``mask``: ``(n_r,)`` bool) pool embodiments and put
         them at their nominal pose: full-batch gathers and ``torch.where``, no host sync (one
         CUDA-graph replay with ``graph_resets``); on the CPU, :meth:`_reset_pool_rows_on_cpu`
-        instead. ``draw``: :meth:`_pool_draw`'s values, made
-        beforehand by a caller that is itself being captured (``graph_step``); None: drawn
-        here."""
+        instead. ``draw``: :meth:`_pool_draw`'s values, made beforehand by a caller that is
+        itself being captured (``graph_step``); None: drawn here."""
         index, noise = draw if draw is not None else self._pool_draw(block)
         if self._row_pool_resets:
             self._reset_pool_rows_on_cpu(block, mask.nonzero().flatten(), index, noise)
@@ -603,8 +602,9 @@ class LeggedEnv(EnvBase):
     ) -> None:
         """:meth:`_reset_from_pool` on the CPU, where reading the mask costs nothing: only the
         ``local`` rows (``(k,)`` int64) are gathered, stored and written, with their share of the
-        full-block draws ``index``, ``noise``, so the values equal the full-batch path's (256 t1
-        envs: the gathers and masked writes over every row were ~5 ms of a ~70 ms step)."""
+        full-block draws ``index``, ``noise``, so the values equal the full-batch path's (a
+        5-row reset of 256 t1 envs: 3.7 -> 1.8 ms; the full-batch gathers and masked writes
+        touch every row)."""
         if local.numel() == 0:
             return
         e = block.pool.gather(index[local])

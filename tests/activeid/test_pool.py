@@ -10,6 +10,7 @@ import pytest
 import torch
 from tensordict import TensorDictBase
 
+from activeid.envs import LeggedEnv
 from activeid.factory import make_env
 from activeid.pool import DERIVED_FIELDS
 
@@ -125,7 +126,7 @@ def test_pool_refresh_replaces_entries_and_state_resumes_exactly() -> None:
     assert torch.equal(first, roll())
 
 
-def _roll_with_partial_resets(env, actions: list[torch.Tensor]) -> TensorDictBase:  # noqa: ANN001
+def _roll_with_partial_resets(env: LeggedEnv, actions: list[torch.Tensor]) -> TensorDictBase:
     """``env``'s steps under ``actions``, with every third step followed by a reset of changing
     rows (of 4 envs); the stacked ``"next"`` entries."""
     td, out = env.reset(), []
