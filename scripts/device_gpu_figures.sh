@@ -77,7 +77,7 @@
 # Queue for the next machine (most informative first). Done: the twelfth session's H200 passed the GPU tests of the
 # failed-capture recovery, the two-graph multi-robot graph_step, compile_step and robot_groups; its next call
 # (`base train_graph_step memory`) was cut when the machine was taken back, and nothing of it came back. The
-# thirteenth to seventeenth sessions got no machine (12, 13, 11, 12 and 11 refused starts). With a short budget, take
+# thirteenth to seventeenth sessions got no machine (12, 13, 11, 12 and 13 refused starts). With a short budget, take
 # item 0 first: it is a target of issue 6 by itself and needs no `warm` (its warm-up iteration compiles what it uses).
 # One env count per call, so that a take-back loses one of them only, and savecache after the first:
 #   0. MEMORY_ENVS=8192 MEMORY_TIMEOUT=330 bash scripts/device_gpu_figures.sh memory savecache, then in the next call
