@@ -102,6 +102,12 @@ def embodiment_entries(
     return out
 
 
+def entry_model_fields(entries: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The model fields among :func:`embodiment_entries`' (or a pool gather's) entries, under
+    their MuJoCo names (the ``field.`` prefix removed)."""
+    return {k.removeprefix("field."): v for k, v in entries.items() if k.startswith("field.")}
+
+
 class EmbodimentPool:
     """Pre-sampled embodiments of one robot, held on the env's device.
 

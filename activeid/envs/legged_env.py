@@ -44,7 +44,7 @@ from activeid.descriptions import (
 from activeid.envs.graph import current_cuda_stream, recover_from_failed_capture
 from activeid.envs.observations import general_state, joint_state, trunk_height_and_up
 from activeid.ground_truth import GroundTruth
-from activeid.pool import EmbodimentPool, embodiment_targets
+from activeid.pool import EmbodimentPool, embodiment_targets, entry_model_fields
 from activeid.randomization import EmbodimentSampler, RandomizationCfg
 from activeid.robots import get_robot
 from activeid.robots.builder import CONTROL_DT, SUBSTEPS
@@ -530,13 +530,25 @@ class LeggedEnv(EnvBase):
         sim.write_fields(
             sample.model_fields(block.model), env_ids=local.to(sim.device), recompute=True
         )
+        self._start_rows(block, local, e, self._joint_noise(e["q_nominal"], self.rng))
+
+    def _start_rows(
+        self,
+        block: _RobotBlock,
+        local: torch.Tensor,
+        e: dict[str, torch.Tensor],
+        noise: torch.Tensor,
+    ) -> None:
+        """Give ``block``'s ``local`` rows (``(k,)`` int64) the targets of their new embodiments
+        ``e`` (``k`` rows, model fields already written) and reset their simulation at the
+        nominal pose with joint noise ``noise`` (:meth:`_joint_noise`, ``k`` rows)."""
         self._store_targets(block, e, local=local)
-        mask = torch.zeros(sim.num_envs, dtype=torch.bool, device=sim.device)
-        mask[local.to(sim.device)] = True
-        noise = self._joint_noise(e["q_nominal"], self.rng)
+        sim = block.backend
         qpos, qvel = self._nominal_state(
             block, local, e["q_nominal"], e["jnt_range"], e["spawn_height"], noise
         )
+        mask = torch.zeros(sim.num_envs, dtype=torch.bool, device=sim.device)
+        mask[local.to(sim.device)] = True
         sim.reset(mask, qpos, qvel)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: object) -> TensorDictBase:
@@ -608,21 +620,9 @@ class LeggedEnv(EnvBase):
         if local.numel() == 0:
             return
         e = block.pool.gather(index[local])
-        self._store_targets(block, e, local=local)
         sim = block.backend
-        fields = {k.removeprefix("field."): v for k, v in e.items() if k.startswith("field.")}
-        sim.write_fields(fields, env_ids=local.to(sim.device), recompute=False)
-        qpos, qvel = self._nominal_state(
-            block,
-            local,
-            e["q_nominal"],
-            e["jnt_range"],
-            e["spawn_height"],
-            noise[local] if noise.numel() else noise,
-        )
-        mask = torch.zeros(sim.num_envs, dtype=torch.bool, device=sim.device)
-        mask[local.to(sim.device)] = True
-        sim.reset(mask, qpos, qvel)
+        sim.write_fields(entry_model_fields(e), env_ids=local.to(sim.device), recompute=False)
+        self._start_rows(block, local, e, noise[local] if noise.numel() else noise)
 
     def _pool_rows_writer(self, block: _RobotBlock) -> Callable[..., tuple[torch.Tensor, ...]]:
         """:meth:`_write_pool_rows` of ``block``. With ``compile_step`` it is compiled whole where
@@ -658,7 +658,7 @@ class LeggedEnv(EnvBase):
         ``mask`` rows and returns the gathered model fields (full block) and nominal state."""
         e = block.pool.gather(index)
         self._store_targets(block, e, mask=mask)
-        fields = {k.removeprefix("field."): v for k, v in e.items() if k.startswith("field.")}
+        fields = entry_model_fields(e)
         qpos, qvel = self._nominal_state(
             block, None, e["q_nominal"], e["jnt_range"], e["spawn_height"], noise
         )
