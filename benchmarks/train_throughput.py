@@ -6,12 +6,12 @@ one iteration into physics (``LeggedEnv.step_physics``: every robot's decimated 
 (the rest of the env step: observations, terminations, resets, TorchRL plumbing), policy +
 identifier inference, r_id, GAE and the PPO/identifier update (synchronized timers), and the
 physics-only steps/s of the same randomized models (``step_physics`` alone with the same
-decimation, graph replay on CUDA). Prints a
-markdown table, the card's name, peak memory, the memory held after each timed iteration (on CUDA;
-"growth" is the last minus the first, which a long ``--iterations`` run should keep at ~0), and
-the rollout's steps/s in the un-instrumented pass (env and inference, without the instrumented
-pass's synchronizations: what asynchronous work gains shows there), and one line per
-configuration:
+decimation, graph replay on CUDA). Prints a markdown table, the card's name, peak memory
+(torch's, over the timed iterations: the warm-up's graph captures and the instrumented pass are
+left out), the memory held after each timed iteration (on CUDA; "growth" is the last minus the
+first, which a long ``--iterations`` run should keep at ~0), and the rollout's steps/s in the
+un-instrumented pass (env and inference, without the instrumented pass's synchronizations: what
+asynchronous work gains shows there), and one line per configuration:
 
     summary: card=<gpu name without spaces> envs=<N> \
 end_to_end_steps_per_s=<x> env_over_physics=<ratio>
@@ -83,12 +83,12 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     trainer = ActiveIdTrainer(cfg)
     dev = trainer.device
     _phase(f"envs={cfg.env.num_envs}: env and trainer built", start)
-    if dev.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(dev)
     t = time.perf_counter()
     trainer.iteration_step()  # warm-up: kernel compilation, graph capture, allocator
     sync(dev)
     _phase(f"envs={cfg.env.num_envs}: warm-up iteration", t)
+    if dev.type == "cuda":  # the peak of what the recipe repeats: the timed iterations only
+        torch.cuda.reset_peak_memory_stats(dev)
     t = time.perf_counter()
     allocated = []  # GiB held by tensors after each timed iteration (CUDA): growth = a leak
     collect_sps = []  # rollout steps/s (env + inference) of the un-instrumented iterations
@@ -106,6 +106,7 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
         )
     _phase(f"envs={cfg.env.num_envs}: {iterations} timed iteration(s)", t)
     frames = trainer.frames_per_iteration * iterations
+    peak = torch.cuda.max_memory_allocated(dev) / 2**30 if dev.type == "cuda" else float("nan")
 
     # Instrumented iteration: wrap the pieces with synchronized timers.
     timers = {k: _Timer(dev) for k in ("physics", "env", "inference", "reward", "gae", "update")}
@@ -116,7 +117,8 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     trainer.base_env.refresh_pools()
     batch = trainer.collect(cfg.collector.rollout_steps)
     timers["reward"].wrap(trainer.reward)(batch)
-    timers["gae"].wrap(trainer.advantages)(batch.clone())
+    # In place (update recomputes it): a clone would copy the stride-0 entries out T times.
+    timers["gae"].wrap(trainer.advantages)(batch)
     timers["update"].wrap(trainer.update)(batch)
     del trainer.base_env.step_physics  # physics-only runs without the timer's synchronizations
     phys = physics_only(trainer, physics_steps)
@@ -128,7 +130,7 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     if dev.type == "cuda":
         free, total = torch.cuda.mem_get_info(dev)
         mem = {
-            "torch_peak_gib": torch.cuda.max_memory_allocated(dev) / 2**30,
+            "torch_peak_gib": peak,
             "device_used_gib": (total - free) / 2**30,
             "growth_gib": allocated[-1] - allocated[0] if allocated else float("nan"),
         }

@@ -68,10 +68,12 @@
 # install 34, warm 23, autoreset 37, base 75, graph_policy (as fast_auto) 74, tests 90, gru (pad scan) 22,
 # uprofile 53, graphstep 33 (ninth session); sprofile 36, compile 98, train_graph_step 73, train_compile 129
 # (tenth session; compile and train_compile include ~50 s of inductor compilation).
-# The git-ignored .warp_cache/ starts empty in a fresh checkout: the first machine compiles warp's kernels (`warm`:
-# ~160 s on an H100, 84 s on the twelfth session's H200), and `savecache` right after it lets a later machine skip
-# that. The twelfth to sixteenth sessions worked in one persisting checkout (its .whl_* folders stayed), so a cache
-# saved there would serve the next sessions too (H100 and H200 are both sm_90). Budget a start at >= 330 s of device
+# The git-ignored .warp_cache/ starts empty in a fresh checkout, and a machine without a cache compiles warp's
+# kernels first (`warm`: ~160 s on an H100, 84 s on the twelfth session's H200). `bash scripts/warp_cuda_cache.sh`
+# (here, no GPU: warp's NVRTC compiles sm_90 CUBINs offline, ~10 min on 2 cores) fills .warp_cache/ with the kernels
+# these items launch, at their world counts; carry .warp_cache with the last wheel call. Each item's timeline line
+# counts warp's CUDA module loads from the cache and those compiled there (kernels MuJoCo-Warp builds differently on
+# CUDA); `savecache` after the first item brings back the union for the next machine (H100 and H200 are both sm_90). Budget a start at >= 330 s of device
 # time (item 0 needs ~800 s in all: start, the wheel calls, install, its 330 s); refused starts cost 90-180 s
 # each. A machine can be taken back mid-call, and then nothing of that call comes back: keep calls short.
 # Queue for the next machine (most informative first). Done: the twelfth session's H200 passed the GPU tests of the

@@ -26,12 +26,15 @@ export PYTHONWARNINGS=ignore
 export PYTHONFAULTHANDLER=1
 quiet() { grep -v "^Module \|^Warp \|^   \|\[tensordict\]\[INFO\]" ; }
 # item NAME LIMIT_S LINES CMD...: run CMD (its output, quiet, last LINES lines, into $O/NAME.txt)
-# for at most LIMIT_S seconds; append "NAME rc=.. seconds=.." to $O/timeline.txt.
+# for at most LIMIT_S seconds; append "NAME rc=.. seconds=.. warp_modules_cached=.. warp_modules_compiled=.."
+# (warp's module loads on CUDA: from the restored kernel cache, or compiled there) to $O/timeline.txt.
 item() {
   local name=$1 limit=$2 lines=$3 start rc
   shift 3
   start=$(date +%s)
-  timeout -s ABRT "$limit" "$@" 2>&1 | quiet | tail -n "$lines" > "$O/$name.txt"
+  timeout -s ABRT "$limit" "$@" 2>&1 | tee "/tmp/$name.log" | quiet | tail -n "$lines" > "$O/$name.txt"
   rc=${PIPESTATUS[0]}
-  echo "$name rc=$rc seconds=$(( $(date +%s) - start )) limit=$limit" >> "$O/timeline.txt"
+  echo "$name rc=$rc seconds=$(( $(date +%s) - start )) limit=$limit" \
+    "warp_modules_cached=$(grep -c "on device 'cuda.*(cached)" "/tmp/$name.log")" \
+    "warp_modules_compiled=$(grep -c "on device 'cuda.*(compiled)" "/tmp/$name.log")" >> "$O/timeline.txt"
 }
