@@ -73,18 +73,19 @@
 # (here, no GPU: warp's NVRTC compiles sm_90 CUBINs offline, ~10 min on 2 cores) fills .warp_cache/ with the kernels
 # these items launch, at their world counts; carry .warp_cache with the last wheel call. Each item's timeline line
 # counts warp's CUDA module loads from the cache and those compiled there (kernels MuJoCo-Warp builds differently on
-# CUDA); `savecache` after the first item brings back the union for the next machine (H100 and H200 are both sm_90). Budget a start at >= 330 s of device
-# time (item 0 needs ~800 s in all: start, the wheel calls, install, its 330 s); refused starts cost 90-180 s
-# each. A machine can be taken back mid-call, and then nothing of that call comes back: keep calls short.
+# CUDA); `savecache` after the first item brings back the union for the next machine (H100 and H200 are both sm_90).
+# Device time of the eighteenth session's start: ~285 s to the first call's end, ~15 s for the other four wheel
+# calls, install 34 s; so a start and item 0 need ~600 s. Refused starts cost 90-180 s each. A machine can be taken back mid-call, and then nothing of that call comes back: keep calls short.
 # Queue for the next machine (most informative first). Done: the twelfth session's H200 passed the GPU tests of the
 # failed-capture recovery, the two-graph multi-robot graph_step, compile_step and robot_groups; its next call
 # (`base train_graph_step memory`) was cut when the machine was taken back, and nothing of it came back. The
-# thirteenth to seventeenth sessions got no machine (12, 13, 11, 12 and 13 refused starts). With a short budget, take
-# item 0 first: it is a target of issue 6 by itself and needs no `warm` (its warm-up iteration compiles what it uses).
-# One env count per call, so that a take-back loses one of them only, and savecache after the first:
-#   0. MEMORY_ENVS=8192 MEMORY_TIMEOUT=330 bash scripts/device_gpu_figures.sh memory savecache, then in the next call
-#      MEMORY_ENVS=16384 MEMORY_TIMEOUT=400 bash scripts/device_gpu_figures.sh memory   (split and peak memory)
-#   1. bash scripts/device_gpu_figures.sh warm base train_graph_step train_compile
+# thirteenth to seventeenth sessions got no machine (12, 13, 11, 12 and 13 refused starts). The eighteenth session's
+# H100 ran `memory` at 8192 envs, `savecache` and `base` in one call (from the precompiled cache: 95 s and 65 s), and
+# was taken back during the next (16384 envs). With a short budget, take item 0 first (a target of issue 6 by itself;
+# its warm-up iteration loads what it uses). With the precompiled cache carried, `warm` is no longer needed first:
+#   0. MEMORY_ENVS=16384 MEMORY_TIMEOUT=250 bash scripts/device_gpu_figures.sh memory base
+#      (16384 envs, then 4096 on the same machine: the peak now covers the timed iterations only)
+#   1. bash scripts/device_gpu_figures.sh base train_graph_step train_compile
 #      (four robots: graph_step now overlaps the robots' physics between its two graphs; base on the same machine)
 #   2. COMPILE_ROBOTS=go2 COMPILE_FLAGS="--repeats 3 --steps 100" bash scripts/device_gpu_figures.sh compile
 #      (go2's 0.90 with repeats), then, in the next call, envfull (8192 and 16384 worlds; anymal_c t1 after)
