@@ -6,6 +6,8 @@
 # indexes its batched geom fields modulo that number), so each robot is stepped here at the world
 # counts the device items use: 1024 / 2048 / 4096 per robot (train_throughput at 4096 / 8192 / 16384
 # envs, four robots) and 4096 / 8192 / 16384 for go2 and g1 (the env items). ~10 minutes on 2 cores.
+# Each run packs every sm_90 kernel in ~/.cache/warp: to add what a GPU machine compiled itself (its
+# `savecache` parts), untar those into ~/.cache first (tar -C ~/.cache -xzf PART --skip-old-files).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cache="python scripts/warp_cuda_cache.py --out .warp_cache --"
