@@ -75,7 +75,9 @@
 # counts warp's CUDA module loads from the cache and those compiled there (kernels MuJoCo-Warp builds differently on
 # CUDA); `savecache` after the first item brings back the union for the next machine (H100 and H200 are both sm_90).
 # Device time of the eighteenth session's start: ~285 s to the first call's end, ~15 s for the other four wheel
-# calls, install 34 s; so a start and item 0 need ~600 s. Refused starts cost 90-180 s each. A machine can be taken back mid-call, and then nothing of that call comes back: keep calls short.
+# calls, install 34 s; so a start and item 0 need ~600 s. Refused starts cost 90-180 s each. A machine can be
+# taken back mid-call, and then nothing of that call comes back: keep calls short. The eighteenth session's later
+# starts (11:21 to 12:31 UTC) were all refused.
 # Queue for the next machine (most informative first). Done: the twelfth session's H200 passed the GPU tests of the
 # failed-capture recovery, the two-graph multi-robot graph_step, compile_step and robot_groups; its next call
 # (`base train_graph_step memory`) was cut when the machine was taken back, and nothing of it came back. The
