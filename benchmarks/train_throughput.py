@@ -11,7 +11,8 @@ decimation, graph replay on CUDA). Prints a markdown table, the card's name, pea
 left out), the memory held after each timed iteration (on CUDA; "growth" is the last minus the
 first, which a long ``--iterations`` run should keep at ~0), and the rollout's steps/s in the
 un-instrumented pass (env and inference, without the instrumented pass's synchronizations: what
-asynchronous work gains shows there), and one line per configuration:
+asynchronous work gains shows there), what the instrumented pass's rollout holds per frame (its
+largest entries), and one line per configuration:
 
     summary: card=<gpu name without spaces> envs=<N> \
 end_to_end_steps_per_s=<x> env_over_physics=<ratio>
@@ -30,6 +31,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
 from timing import RECIPE_CONFIG, card_name, print_profile, sync
 
 from activeid.actuation import joint_targets
@@ -76,6 +78,21 @@ def physics_only(trainer: ActiveIdTrainer, steps: int) -> float:
     return env.num_envs * steps / (time.perf_counter() - t)
 
 
+def storage_per_frame(batch: TensorDictBase, top: int = 4) -> tuple[float, list[tuple[str, float]]]:
+    """KB per frame that a ``(N, T)`` rollout holds (each storage counted once: stride-0 views
+    and entries shared between the root and ``"next"`` cost what they hold), and its ``top``
+    largest entries as ``(key, KB per frame)``."""
+    frames = batch.numel()
+    storages: dict[int, tuple[int, str]] = {}
+    for key, value in batch.items(include_nested=True, leaves_only=True):
+        storage = value.untyped_storage()
+        name = "/".join(key) if isinstance(key, tuple) else key
+        storages.setdefault(storage.data_ptr(), (storage.nbytes(), name))
+    total = sum(nbytes for nbytes, _ in storages.values()) / frames / 1024
+    largest = sorted(storages.values(), key=lambda entry: -entry[0])[:top]
+    return total, [(name, nbytes / frames / 1024) for nbytes, name in largest]
+
+
 def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[str, float]:
     """Benchmark one configuration; returns the figures of one table row."""
     start = time.perf_counter()
@@ -116,6 +133,13 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     trainer.rollout_policy = timers["inference"].wrap(trainer.rollout_policy)
     trainer.base_env.refresh_pools()
     batch = trainer.collect(cfg.collector.rollout_steps)
+    kb, largest = storage_per_frame(batch)
+    print(
+        f"  envs={cfg.env.num_envs}: the rollout holds {kb:.1f} KB per frame "
+        f"({kb * batch.numel() / 2**20:.2f} GiB); largest: "
+        + ", ".join(f"{name} {size:.2f}" for name, size in largest),
+        flush=True,
+    )
     timers["reward"].wrap(trainer.reward)(batch)
     # In place (update recomputes it): a clone would copy the stride-0 entries out T times.
     timers["gae"].wrap(trainer.advantages)(batch)
