@@ -156,7 +156,8 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
         mem = {
             "torch_peak_gib": peak,
             "device_used_gib": (total - free) / 2**30,
-            "growth_gib": allocated[-1] - allocated[0] if allocated else float("nan"),
+            # One timed iteration has nothing to compare with: growth needs --iterations >= 2.
+            "growth_gib": allocated[-1] - allocated[0] if len(allocated) > 1 else float("nan"),
         }
     return {
         "envs": cfg.env.num_envs,

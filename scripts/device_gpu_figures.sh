@@ -97,6 +97,8 @@
 #      UPDATE_TIMEOUT=330 bash scripts/device_gpu_figures.sh update
 #   4. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism savecache
 #   5. bash scripts/device_gpu_figures.sh contactpool
+#   6. bash scripts/device_gpu_figures.sh growth   (15 timed iterations: growth was never measured; the earlier
+#      rows ran one timed iteration, whose growth column was 0 by construction)
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
