@@ -72,7 +72,7 @@ def compile_for_cuda(module: wp_context.Module, block_dim: int, arch: int) -> st
     """Compile one module variant to a CUBIN in warp's kernel cache, where a CUDA device of
     ``arch`` looks for it; returns ``"compiled"``, ``"cached"`` or the error."""
     try:
-        module.get_module_hash(block_dim)
+        module.get_module_hash(block_dim)  # hashing the variant resolves its options
         options = module.resolved_options[block_dim]
         identifier = module.get_module_identifier(block_dim)
         module_dir = os.path.join(wp.config.kernel_cache_dir, identifier)
