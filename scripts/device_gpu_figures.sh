@@ -114,9 +114,9 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     eager) item train_4096_eager 150 7 $tt $EAGER ;;
     update) eval "item update_4096 ${UPDATE_TIMEOUT:-450} 60 python3 benchmarks/update_throughput.py ${VARIANTS:+--variants $VARIANTS}" ;;
     fast) item train_fast "${FAST_TIMEOUT:-450}" 30 $tt --num-envs ${FAST_ENVS:-4096 8192 16384} --minibatch-envs 256 $FAST ;;
-    memory) item train_8192_16384 "${MEMORY_TIMEOUT:-400}" 9 $tt --num-envs ${MEMORY_ENVS:-8192 16384} --minibatch-envs 256 ${EXTRA:-} ;;
+    memory) item train_8192_16384 "${MEMORY_TIMEOUT:-400}" 24 $tt --num-envs ${MEMORY_ENVS:-8192 16384} --minibatch-envs 256 ${EXTRA:-} ;;
     uprofile) item update_profile "${UPROFILE_TIMEOUT:-200}" 45 python3 benchmarks/update_throughput.py --variants "update_cudagraph=false identifier.recurrent_backend=scan" --steps 4 --warmup 3 --profile ;;
-    growth) item train_growth 260 9 python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 15 ;;
+    growth) item train_growth 260 30 python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 15 ;;
     modules) item modules_compile 70 14 python3 benchmarks/modules_throughput.py --device cuda --num-envs 4096 --iters 5 --compile ;;
     amp)
       item train_4096_amp 70 7 $tt amp=true
