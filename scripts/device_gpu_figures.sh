@@ -83,10 +83,11 @@
 # (`base train_graph_step memory`) was cut when the machine was taken back, and nothing of it came back. The
 # thirteenth to seventeenth sessions got no machine (12, 13, 11, 12 and 13 refused starts). The eighteenth session's
 # H100 ran `memory` at 8192 envs, `savecache` and `base` in one call (from the precompiled cache: 95 s and 65 s), and
-# was taken back during the next (16384 envs). With a short budget, take item 0 first (a target of issue 6 by itself;
-# its warm-up iteration loads what it uses). With the precompiled cache carried, `warm` is no longer needed first:
-#   0. MEMORY_ENVS=16384 MEMORY_TIMEOUT=250 bash scripts/device_gpu_figures.sh memory base
-#      (16384 envs, then 4096 on the same machine: the peak now covers the timed iterations only)
+# was taken back during the next (16384 envs). The nineteenth session got no machine (11 refused starts, 15:41 to
+# 16:52 UTC). With a short budget, take item 0 first in the wheel call (the two memory targets of issue 6; `growth`
+# runs 4096 envs for 15 timed iterations, so it also gives the end-to-end rate and the peak with the new measure and
+# replaces `base` there). With the precompiled cache carried, `warm` is no longer needed first:
+#   0. MEMORY_ENVS=16384 MEMORY_TIMEOUT=250 bash scripts/device_gpu_figures.sh memory growth   (~150 s + ~230 s)
 #   1. bash scripts/device_gpu_figures.sh base train_graph_step train_compile
 #      (four robots: graph_step now overlaps the robots' physics between its two graphs; base on the same machine)
 #   2. COMPILE_ROBOTS=go2 COMPILE_FLAGS="--repeats 3 --steps 100" bash scripts/device_gpu_figures.sh compile
@@ -97,8 +98,8 @@
 #      UPDATE_TIMEOUT=330 bash scripts/device_gpu_figures.sh update
 #   4. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism savecache
 #   5. bash scripts/device_gpu_figures.sh contactpool
-#   6. bash scripts/device_gpu_figures.sh growth   (15 timed iterations: growth was never measured; the earlier
-#      rows ran one timed iteration, whose growth column was 0 by construction)
+#   (growth, item 0 now: growth was never measured; the earlier rows ran one timed iteration, whose growth column
+#   was 0 by construction)
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
