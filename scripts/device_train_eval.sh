@@ -15,7 +15,9 @@ cp /tmp/runs/gpu/weights.pt "$O/" 2>/dev/null  # portable checkpoint: resume= it
 for s in steps_per_s mse_joint gpu_memory_gib gpu_peak_memory_gib; do  # memory held per iteration: growth
   cp "/tmp/runs/gpu/scalars/$s.csv" "$O/" 2>/dev/null
 done
-[ "${EVAL_S:-240}" = 0 ] && exit 0  # train only (timeout 0 would mean no limit): evaluate in a later call
+if [ "${EVAL_S:-240}" = 0 ]; then  # train only (timeout 0 would mean no limit): evaluate in a later call
+  tail -n 30 "$O"/train_run.txt; exit 0
+fi
 timeout -s TERM "${EVAL_S:-240}" python3 recipes/evaluate.py checkpoint="${CHECKPOINT:-/tmp/runs/gpu/checkpoint.pt}" out=/tmp/eval \
   eval.num_embodiments=16 eval.baseline_iterations=${BASELINE_ITERS:-2} 2>&1 | quiet | tail -40 > "$O/eval.txt"
 cp /tmp/eval/table.txt /tmp/eval/final_errors.csv /tmp/eval/*.png "$O/" 2>/dev/null
