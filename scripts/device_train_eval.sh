@@ -7,6 +7,7 @@
 #   bash scripts/device_train_eval.sh            # after the wheel calls
 . scripts/device_prelude.sh
 TRAIN_S=${TRAIN_S:-300}
+EVAL_S=${EVAL_S:-240}
 EXTRA=${EXTRA:-}
 resume=${RESUME:+resume=$RESUME}
 [ "$TRAIN_S" != 0 ] && timeout -s TERM "$TRAIN_S" python3 recipes/ppo_active_id.py backend=warp logger.log_dir=/tmp/runs \
@@ -15,10 +16,10 @@ cp /tmp/runs/gpu/weights.pt "$O/" 2>/dev/null  # portable checkpoint: resume= it
 for s in steps_per_s mse_joint gpu_memory_gib gpu_peak_memory_gib; do  # memory held per iteration: growth
   cp "/tmp/runs/gpu/scalars/$s.csv" "$O/" 2>/dev/null
 done
-if [ "${EVAL_S:-240}" = 0 ]; then  # train only (timeout 0 would mean no limit): evaluate in a later call
+if [ "$EVAL_S" = 0 ]; then  # train only (timeout 0 would mean no limit): evaluate in a later call
   tail -n 30 "$O"/train_run.txt; exit 0
 fi
-timeout -s TERM "${EVAL_S:-240}" python3 recipes/evaluate.py checkpoint="${CHECKPOINT:-/tmp/runs/gpu/checkpoint.pt}" out=/tmp/eval \
+timeout -s TERM "$EVAL_S" python3 recipes/evaluate.py checkpoint="${CHECKPOINT:-/tmp/runs/gpu/checkpoint.pt}" out=/tmp/eval \
   eval.num_embodiments=16 eval.baseline_iterations=${BASELINE_ITERS:-2} 2>&1 | quiet | tail -40 > "$O/eval.txt"
 cp /tmp/eval/table.txt /tmp/eval/final_errors.csv /tmp/eval/*.png "$O/" 2>/dev/null
 tail -n 30 "$O"/train_run.txt "$O"/eval.txt
