@@ -88,6 +88,7 @@
 # runs 4096 envs for 15 timed iterations, so it also gives the end-to-end rate and the peak with the new measure and
 # replaces `base` there). With the precompiled cache carried, `warm` is no longer needed first:
 #   0. MEMORY_ENVS=16384 MEMORY_TIMEOUT=250 bash scripts/device_gpu_figures.sh memory growth   (~150 s + ~230 s)
+#      (growth was never measured: the earlier rows ran one timed iteration, whose growth column was 0 by construction)
 #   1. bash scripts/device_gpu_figures.sh base train_graph_step train_compile
 #      (four robots: graph_step now overlaps the robots' physics between its two graphs; base on the same machine)
 #   2. COMPILE_ROBOTS=go2 COMPILE_FLAGS="--repeats 3 --steps 100" bash scripts/device_gpu_figures.sh compile
@@ -98,8 +99,6 @@
 #      UPDATE_TIMEOUT=330 bash scripts/device_gpu_figures.sh update
 #   4. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism savecache
 #   5. bash scripts/device_gpu_figures.sh contactpool
-#   (growth, item 0 now: growth was never measured; the earlier rows ran one timed iteration, whose growth column
-#   was 0 by construction)
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
