@@ -18,6 +18,8 @@ largest entries), and one line per configuration:
 end_to_end_steps_per_s=<x> env_over_physics=<ratio>
 
 ``env_over_physics`` is the env's throughput during collection (physics + glue) over physics-only.
+An env count that runs out of device memory gets a row saying so, with what torch held at most
+before the failed allocation (and ``out_of_memory=1`` in its summary line); the next count runs.
 
     python benchmarks/train_throughput.py --num-envs 4096 8192 16384            # on the GPU
     python benchmarks/train_throughput.py --backend mujoco --device cpu --num-envs 8 --iterations 1
@@ -26,6 +28,7 @@ end_to_end_steps_per_s=<x> env_over_physics=<ratio>
 from __future__ import annotations
 
 import argparse
+import gc
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -97,6 +100,8 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     """Benchmark one configuration; returns the figures of one table row."""
     start = time.perf_counter()
     cfg = load_cfg(RECIPE_CONFIG, cfg_args)
+    if torch.device(cfg.device).type == "cuda":  # an out-of-memory row reports this count's peak
+        torch.cuda.reset_peak_memory_stats(cfg.device)
     trainer = ActiveIdTrainer(cfg)
     dev = trainer.device
     _phase(f"envs={cfg.env.num_envs}: env and trainer built", start)
@@ -170,6 +175,24 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     }
 
 
+def is_out_of_memory(error: BaseException) -> bool:
+    """Whether ``error`` is the device running out of memory: torch's, or warp's allocator (a
+    ``RuntimeError`` "Failed to allocate N bytes on device ...")."""
+    if isinstance(error, torch.OutOfMemoryError):
+        return True
+    return isinstance(error, RuntimeError) and "Failed to allocate" in str(error)
+
+
+def out_of_memory_row(num_envs: int, device: torch.device, error: BaseException) -> dict[str, Any]:
+    """A table row for an env count that did not fit: what torch held at most before the failed
+    allocation, and the card's size (the row's other figures are missing)."""
+    row: dict[str, Any] = {"envs": num_envs, "out_of_memory": str(error).splitlines()[0][:160]}
+    if device.type == "cuda":
+        row["torch_peak_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
+        row["card_gib"] = torch.cuda.mem_get_info(device)[1] / 2**30
+    return row
+
+
 def profile_iteration(cfg_args: list[str], rows: int = 25) -> None:
     """Print the ops that take the most device (CUDA) or CPU time in one iteration, after a
     warm-up iteration."""
@@ -226,7 +249,19 @@ def main(argv: Sequence[str] | None = None) -> None:
             *args.overrides,
         ]
         first_cfg_args = first_cfg_args or cfg_args
-        rows.append(measure(cfg_args, args.iterations, args.physics_steps))
+        try:
+            rows.append(measure(cfg_args, args.iterations, args.physics_steps))
+        except (torch.OutOfMemoryError, RuntimeError) as error:
+            if not is_out_of_memory(error):
+                raise
+            # A row saying so, and the next (smaller or larger) count still runs.
+            rows.append(out_of_memory_row(n, torch.device(device), error))
+            print(f"  envs={n}: out of memory ({rows[-1]['out_of_memory']})", flush=True)
+            del error  # its traceback holds the trainer: free it before the next count
+            gc.collect()
+            if torch.device(device).type == "cuda":
+                torch.cuda.empty_cache()
+            continue
         r = rows[-1]
         print(f"  envs={n}: end-to-end {r['end_to_end']:,.0f} steps/s", flush=True)
     print(
@@ -236,6 +271,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     print("|" + " ---: |" * 15)
     for r in rows:
+        if "out_of_memory" in r:
+            print(
+                f"| {r['envs']} | out of memory: torch held at most "
+                f"{r.get('torch_peak_gib', float('nan')):.1f} GiB of the card's "
+                f"{r.get('card_gib', float('nan')):.1f} before the failed allocation |" + " |" * 13
+            )
+            continue
         print(
             f"| {r['envs']} | {r['end_to_end']:,.0f} | {r['collect_sps']:,.0f} "
             f"| {r['env_sps']:,.0f} "
@@ -250,6 +292,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     print()
     card_id = "".join(card.split())
     for r in rows:
+        if "out_of_memory" in r:
+            print(f"summary: card={card_id} envs={r['envs']} out_of_memory=1")
+            continue
         print(
             f"summary: card={card_id} envs={r['envs']} "
             f"end_to_end_steps_per_s={r['end_to_end']:.1f} "
