@@ -29,7 +29,7 @@ from omegaconf import DictConfig
 
 from activeid import keys
 from activeid.descriptions import GENERAL_SLICES, GENERAL_UNITS, JOINT_SLICES, JOINT_UNITS
-from activeid.training import ActiveIdTrainer, make_env_from_cfg
+from activeid.training import ActiveIdTrainer, make_env_from_cfg, physical_targets
 
 PAPER_JOINT = (
     "rotor_inertia",
@@ -108,8 +108,7 @@ def evaluate_method(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> E
         for field, e in physical_field_errors(
             nxt.get(keys.PRED_JOINT),
             nxt.get(keys.PRED_GENERAL),
-            nxt.get(keys.TRUE_JOINT_PHYSICAL),
-            nxt.get(keys.TRUE_GENERAL_PHYSICAL),
+            *physical_targets(nxt),
             nxt.get(keys.JOINT_MASK),
         ).items()
     }

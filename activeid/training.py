@@ -242,6 +242,20 @@ def robot_minibatches(
     return out
 
 
+def physical_targets(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """The true joint and general descriptions of ``td`` (e.g. a rollout's ``"next"`` side) in
+    physical units: the stored ones where ``td`` holds them (an env's step), else the normalized
+    targets denormalized (a trainer's rollout, which leaves the physical copies out; the two agree
+    to float32 rounding, and values within 1e-9 of 0 in log-normalized fields come back as 1e-9)."""
+    if keys.TRUE_JOINT_PHYSICAL in td.keys(True, True):
+        return td.get(keys.TRUE_JOINT_PHYSICAL), td.get(keys.TRUE_GENERAL_PHYSICAL)
+    from activeid.modules.identifier import predictions_to_physical
+
+    return predictions_to_physical(
+        td.get(keys.TRUE_JOINT_DESCRIPTION), td.get(keys.TRUE_GENERAL_DESCRIPTION)
+    )
+
+
 def _empty_rollout(step: TensorDictBase, steps: int) -> TensorDictBase:
     """An uninitialized ``(N, steps)`` tensordict with the entries of one ``(N,)`` step."""
     n = step.batch_size[0]
@@ -269,6 +283,9 @@ class ActiveIdTrainer:
             baselines (``"hold"``, ``"random"``, ``"sine"``); passive runs train the identifier
             only.
     """
+
+    rollout_exclude: tuple = (keys.TRUE_JOINT_PHYSICAL, keys.TRUE_GENERAL_PHYSICAL)
+    """Step entries :meth:`collect` leaves out of the rollout (root and ``"next"``)."""
 
     def __init__(
         self, cfg: DictConfig, env: LeggedEnv | None = None, actions: str = "policy"
@@ -423,7 +440,10 @@ class ActiveIdTrainer:
         (the env's ``constant_keys``: joint mask, nominal descriptions, robot id) are stored
         once, as expanded views; entries whose ``"next"`` value equals the root one (the env's
         ``episode_constant_keys``: targets, ground truth) are stored once per step, the ``"next"``
-        side being the same tensors as the root side.
+        side being the same tensors as the root side. The entries of :attr:`rollout_exclude`
+        (the targets in physical units, which nothing of the update reads: a third of what a
+        frame holds) are not stored; :func:`physical_targets` gives them back from the
+        normalized targets.
         """
         buffer: TensorDictBase | None = None
         shared: dict = {}
@@ -431,6 +451,7 @@ class ActiveIdTrainer:
         constant = [
             k if isinstance(k, tuple) else (k,) for k in getattr(self.base_env, "constant_keys", ())
         ]
+        skipped = [*mirrored, *self.rollout_exclude, *(("next", k) for k in self.rollout_exclude)]
         td = self.carry
         with set_exploration_type(ExplorationType.RANDOM):
             for t in range(steps):
@@ -442,12 +463,12 @@ class ActiveIdTrainer:
                 td, td_next = self.env.step_and_maybe_reset(td)
                 if buffer is None:
                     shared = _constant_entries(td, constant)
-                    buffer = _empty_rollout(td.exclude(*shared, *mirrored), steps)
+                    buffer = _empty_rollout(td.exclude(*shared, *skipped), steps)
                 for key, value in list(shared.items()):
                     if not _same_tensor(td.get(key), value):  # not shared after all: per step
                         buffer.set(key, _over_time(value, steps).clone())
                         del shared[key]
-                buffer[:, t] = td.exclude(*shared, *mirrored)
+                buffer[:, t] = td.exclude(*shared, *skipped)
                 # TorchRL merges a partial reset into the carried step by copying every entry
                 # (torch.where(~reset, step, reset)). Where this step's "next" value was still
                 # the env's buffer, both sides of that merge are the buffer, so the copy holds
@@ -638,8 +659,7 @@ class ActiveIdTrainer:
         nxt = batch.get("next")
         errors = physical_field_errors(
             *(nxt.get(k) for k in self._prediction_keys()),
-            nxt.get(keys.TRUE_JOINT_PHYSICAL),
-            nxt.get(keys.TRUE_GENERAL_PHYSICAL),
+            *physical_targets(nxt),
             nxt.get(keys.JOINT_MASK),
         )
         rid = batch.get(keys.ROBOT_ID).flatten()

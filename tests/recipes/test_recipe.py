@@ -17,6 +17,7 @@ from activeid.config import ConfigError, load_cfg
 from activeid.training import (
     ActiveIdTrainer,
     join_repeated,
+    physical_targets,
     robot_minibatches,
     select_rows,
     split_repeated,
@@ -280,7 +281,10 @@ def test_collect_equals_stacked_steps_and_shares_constants():
         for _ in range(24):
             step, td = trainer.env.step_and_maybe_reset(trainer.policy(td))
             steps.append(step)
-    reference = torch.stack(steps, dim=1)
+    stacked = torch.stack(steps, dim=1)
+    left_out = [*trainer.rollout_exclude, *(("next", *k) for k in trainer.rollout_exclude)]
+    reference = stacked.exclude(*left_out)
+    assert all(k in stacked.keys(True, True) for k in left_out)
 
     assert batch.batch_size == reference.batch_size == torch.Size([4, 24])
     assert set(batch.keys(True, True)) == set(reference.keys(True, True))
@@ -292,9 +296,23 @@ def test_collect_equals_stacked_steps_and_shares_constants():
         assert batch.get(key).stride(1) == 0, key
     assert batch.get(keys.JOINT_STATE).stride(1) != 0
     # Targets and ground truth are stored once per step: "next" holds the root's tensors.
-    mirrored = (keys.TRUE_JOINT_DESCRIPTION, keys.TRUE_GENERAL_PHYSICAL, (keys.GROUND_TRUTH, "com"))
+    mirrored = (
+        keys.TRUE_JOINT_DESCRIPTION,
+        keys.TRUE_GENERAL_DESCRIPTION,
+        (keys.GROUND_TRUTH, "com"),
+    )
     for key in mirrored:
         assert batch.get(("next", *key)) is batch.get(key), key
+    # The physical targets left out come back from the normalized ones.
+    joint, general = physical_targets(batch.get("next"))
+    mask = stacked.get(("next", *keys.JOINT_MASK)).unsqueeze(-1)
+    true_joint = stacked.get(("next", *keys.TRUE_JOINT_PHYSICAL))
+    torch.testing.assert_close(
+        torch.where(mask, joint, 0.0), torch.where(mask, true_joint, 0.0), rtol=1e-5, atol=1e-7
+    )
+    torch.testing.assert_close(
+        general, stacked.get(("next", *keys.TRUE_GENERAL_PHYSICAL)), rtol=1e-5, atol=1e-7
+    )
 
 
 def test_auto_reset_env_gives_the_rollout_and_rewards_of_torchrl_resets():
@@ -448,8 +466,7 @@ def test_robot_errors_are_the_per_robot_means_of_the_field_errors():
     errors = physical_field_errors(
         nxt.get(trainer.identifier.keys.pred_joint),
         nxt.get(trainer.identifier.keys.pred_general),
-        nxt.get(keys.TRUE_JOINT_PHYSICAL),
-        nxt.get(keys.TRUE_GENERAL_PHYSICAL),
+        *physical_targets(nxt),
         nxt.get(keys.JOINT_MASK),
     )
     rid = batch.get(keys.ROBOT_ID)
