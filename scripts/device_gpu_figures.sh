@@ -23,7 +23,7 @@
 #            $EXTRA, if set, adds recipe options, e.g. EXTRA=env.auto_reset=true; $MEMORY_ENVS
 #            replaces the env counts);
 #   growth   issue 6: 15 timed iterations at 4096 envs, the memory held after each (no growth over
-#            a long run);
+#            a long run; $GROWTH_ITERS and $GROWTH_TIMEOUT replace 15 and its 260 s);
 #   modules  issue 4: the modules with and without torch.compile;
 #   amp      issue 6: the iteration with bf16 autocast, then also with the rollout policy as a CUDA graph;
 #   envgraph issue 3: go2 and g1 at 4096 worlds, pool resets eager against CUDA-graph replays;
@@ -116,7 +116,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     fast) item train_fast "${FAST_TIMEOUT:-450}" 30 $tt --num-envs ${FAST_ENVS:-4096 8192 16384} --minibatch-envs 256 $FAST ;;
     memory) item train_8192_16384 "${MEMORY_TIMEOUT:-400}" 24 $tt --num-envs ${MEMORY_ENVS:-8192 16384} --minibatch-envs 256 ${EXTRA:-} ;;
     uprofile) item update_profile "${UPROFILE_TIMEOUT:-200}" 45 python3 benchmarks/update_throughput.py --variants "update_cudagraph=false identifier.recurrent_backend=scan" --steps 4 --warmup 3 --profile ;;
-    growth) item train_growth 260 30 python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 15 ;;
+    growth) item train_growth "${GROWTH_TIMEOUT:-260}" 30 python3 benchmarks/train_throughput.py --num-envs 4096 --iterations "${GROWTH_ITERS:-15}" ;;
     modules) item modules_compile 70 14 python3 benchmarks/modules_throughput.py --device cuda --num-envs 4096 --iters 5 --compile ;;
     amp)
       item train_4096_amp 70 7 $tt amp=true
