@@ -252,7 +252,9 @@ def physical_targets(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
     from activeid.modules.identifier import predictions_to_physical
 
     return predictions_to_physical(
-        td.get(keys.TRUE_JOINT_DESCRIPTION), td.get(keys.TRUE_GENERAL_DESCRIPTION)
+        td.get(keys.TRUE_JOINT_DESCRIPTION),
+        td.get(keys.TRUE_GENERAL_DESCRIPTION),
+        td.get(keys.JOINT_MASK),  # padded joints 0, as the env writes them
     )
 
 
@@ -441,7 +443,7 @@ class ActiveIdTrainer:
         once, as expanded views; entries whose ``"next"`` value equals the root one (the env's
         ``episode_constant_keys``: targets, ground truth) are stored once per step, the ``"next"``
         side being the same tensors as the root side. The entries of :attr:`rollout_exclude`
-        (the targets in physical units, which nothing of the update reads: a third of what a
+        (the targets in physical units, which nothing of the update reads: ~30 % of what a
         frame holds) are not stored; :func:`physical_targets` gives them back from the
         normalized targets.
         """

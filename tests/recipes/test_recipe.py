@@ -305,11 +305,8 @@ def test_collect_equals_stacked_steps_and_shares_constants():
         assert batch.get(("next", *key)) is batch.get(key), key
     # The physical targets left out come back from the normalized ones.
     joint, general = physical_targets(batch.get("next"))
-    mask = stacked.get(("next", *keys.JOINT_MASK)).unsqueeze(-1)
     true_joint = stacked.get(("next", *keys.TRUE_JOINT_PHYSICAL))
-    torch.testing.assert_close(
-        torch.where(mask, joint, 0.0), torch.where(mask, true_joint, 0.0), rtol=1e-5, atol=1e-7
-    )
+    torch.testing.assert_close(joint, true_joint, rtol=1e-5, atol=1e-7)
     torch.testing.assert_close(
         general, stacked.get(("next", *keys.TRUE_GENERAL_PHYSICAL)), rtol=1e-5, atol=1e-7
     )
