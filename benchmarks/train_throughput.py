@@ -250,19 +250,20 @@ def main(argv: Sequence[str] | None = None) -> None:
         ]
         first_cfg_args = first_cfg_args or cfg_args
         try:
-            rows.append(measure(cfg_args, args.iterations, args.physics_steps))
-        except (torch.OutOfMemoryError, RuntimeError) as error:
+            r = measure(cfg_args, args.iterations, args.physics_steps)
+        except RuntimeError as error:  # torch.OutOfMemoryError is a RuntimeError too
             if not is_out_of_memory(error):
                 raise
-            # A row saying so, and the next (smaller or larger) count still runs.
-            rows.append(out_of_memory_row(n, torch.device(device), error))
-            print(f"  envs={n}: out of memory ({rows[-1]['out_of_memory']})", flush=True)
-            del error  # its traceback holds the trainer: free it before the next count
+            r = out_of_memory_row(n, torch.device(device), error)
+        rows.append(r)
+        if "out_of_memory" in r:
+            # A row saying so, and the next count still runs. Freed here, not in the except
+            # block: while it is handled, the exception's traceback keeps the trainer alive.
+            print(f"  envs={n}: out of memory ({r['out_of_memory']})", flush=True)
             gc.collect()
             if torch.device(device).type == "cuda":
                 torch.cuda.empty_cache()
             continue
-        r = rows[-1]
         print(f"  envs={n}: end-to-end {r['end_to_end']:,.0f} steps/s", flush=True)
     print(
         "\n| envs | end-to-end steps/s | rollout steps/s | env steps/s (collect) "

@@ -13,11 +13,9 @@ import train_throughput  # noqa: E402
 
 
 def _row(num_envs: int) -> dict[str, float]:
-    figures = dict.fromkeys(
-        ("end_to_end", "collect_sps", "env_sps", "physics_sps", "t_physics", "t_glue"), 1.0
-    )
-    figures |= dict.fromkeys(("t_inference", "t_reward", "t_gae", "t_update"), 1.0)
-    return {"envs": num_envs, **figures}
+    figures = ("end_to_end", "collect_sps", "env_sps", "physics_sps")
+    times = ("t_physics", "t_glue", "t_inference", "t_reward", "t_gae", "t_update")
+    return {"envs": num_envs, **dict.fromkeys(figures + times, 1.0)}
 
 
 def _fake_measure(failing: BaseException):
