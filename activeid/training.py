@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import Compose, InitTracker
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -158,7 +158,7 @@ def _constant_entries(td: TensorDictBase, candidates: Sequence) -> dict:
     as one tensor on both sides (root and ``"next"``): env buffers handed out at every step."""
     out = {}
     for key in candidates:
-        full = ("next", *key) if isinstance(key, tuple) else ("next", key)
+        full = unravel_key(("next", key))
         root, nxt = td.get(key, None), td.get(full, None)
         if root is not None and nxt is not None and _same_tensor(root, nxt):
             out[key] = out[full] = nxt

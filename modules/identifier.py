@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
@@ -54,10 +54,6 @@ __all__ = [
     "make_identifier",
     "predictions_to_physical",
 ]
-
-
-def _next(key: NestedKey) -> tuple[str, ...]:
-    return ("next", *((key,) if isinstance(key, str) else key))
 
 
 @dataclass(frozen=True)
@@ -293,7 +289,7 @@ class IdentificationNet(TensorDictSequential):
             num_layers=num_layers,
             recurrent_backend=recurrent_backend,
             in_keys=[k.embedding, k.hidden, K.IS_INIT],
-            out_keys=[k.core, _next(k.hidden)],
+            out_keys=[k.core, unravel_key(("next", k.hidden))],
         )
         heads = TensorDictModule(
             _Heads(
@@ -319,7 +315,7 @@ class IdentificationNet(TensorDictSequential):
             _ResetHidden(k.hidden),
             gru,
             heads,
-            selected_out_keys=[k.pred_joint, k.pred_general, _next(k.hidden)],
+            selected_out_keys=[k.pred_joint, k.pred_general, unravel_key(("next", k.hidden))],
         )
         self.keys = k
         self.hidden_size = hidden_size
@@ -339,7 +335,9 @@ class IdentificationNet(TensorDictSequential):
         ``"next"`` observations from the stored state), so that the per-joint head, the costliest
         part of a step, is not evaluated twice.
         """
-        return TensorDictSequential(*self.module[:3], selected_out_keys=[_next(self.keys.hidden)])
+        return TensorDictSequential(
+            *self.module[:3], selected_out_keys=[unravel_key(("next", self.keys.hidden))]
+        )
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The env transform that adds (and resets to zero) the GRU state ``keys.hidden``.

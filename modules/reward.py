@@ -32,7 +32,7 @@ from dataclasses import dataclass, fields
 from typing import Literal
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.modules import set_recurrent_mode
@@ -43,10 +43,6 @@ from .batching import apply_in_chunks
 from .loss import identification_errors
 
 __all__ = ["IdentificationReward", "identification_reward"]
-
-
-def _next(key: NestedKey) -> tuple[str, ...]:
-    return ("next", *((key,) if isinstance(key, str) else key))
 
 
 def identification_reward(
@@ -102,13 +98,13 @@ class IdentificationReward(TensorDictModuleBase):
             reward: ``(N, T, 1)`` the reward GAE reads (``mode="add"`` / ``"replace"``).
         """
 
-        pred_joint: NestedKey = _next(K.PRED_JOINT)
-        pred_general: NestedKey = _next(K.PRED_GENERAL)
-        true_joint: NestedKey = _next(K.TRUE_JOINT_DESCRIPTION)
-        true_general: NestedKey = _next(K.TRUE_GENERAL_DESCRIPTION)
-        joint_mask: NestedKey = _next(K.JOINT_MASK)
-        reward_id: NestedKey = _next(K.ID_REWARD)
-        reward: NestedKey = _next(K.REWARD)
+        pred_joint: NestedKey = unravel_key(("next", K.PRED_JOINT))
+        pred_general: NestedKey = unravel_key(("next", K.PRED_GENERAL))
+        true_joint: NestedKey = unravel_key(("next", K.TRUE_JOINT_DESCRIPTION))
+        true_general: NestedKey = unravel_key(("next", K.TRUE_GENERAL_DESCRIPTION))
+        joint_mask: NestedKey = unravel_key(("next", K.JOINT_MASK))
+        reward_id: NestedKey = unravel_key(("next", K.ID_REWARD))
+        reward: NestedKey = unravel_key(("next", K.REWARD))
 
     default_keys = _AcceptedKeys
 
@@ -171,7 +167,7 @@ class IdentificationReward(TensorDictModuleBase):
         if self.identifier is None:
             keys += [k.pred_joint, k.pred_general]
         else:
-            keys += [_next(key) for key in self.identifier.in_keys]
+            keys += [unravel_key(("next", key)) for key in self.identifier.in_keys]
         if self.mode == "add":
             keys.append(k.reward)
         return keys
