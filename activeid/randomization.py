@@ -242,8 +242,11 @@ def write_model_fields(
                 raise ValueError(
                     f"model field {name!r}: {len(src)} rows of values for {len(dst)} models"
                 )
-            for d, row in zip(dst, src, strict=True):
-                d[...] = row.reshape(d.shape)
+            if not dst:
+                continue
+            # Reshaped once for all rows: a reshape per row costs as much as the row's copy.
+            for d, row in zip(dst, src.reshape(len(dst), *dst[0].shape), strict=True):
+                d[...] = row
         elif rows is None:
             dst.copy_(value.to(dst.dtype).reshape(dst.shape))
         else:
