@@ -264,6 +264,20 @@ def _empty_rollout(step: TensorDictBase, steps: int) -> TensorDictBase:
     return step.apply(lambda v: v.new_empty((n, steps, *v.shape[1:])), batch_size=[n, steps])
 
 
+def _chain_over_time(
+    buffer: TensorDictBase, key: tuple, next_key: tuple, first: TensorDictBase, steps: int
+) -> None:
+    """Store ``key`` and ``next_key`` of an ``(N, steps)`` rollout as two views of one
+    ``(N, steps + 1)`` tensor, shifted by one step, its first row ``first``'s ``key``: what
+    ``step_mdp`` does to a recurrent state (the ``"next"`` value of step ``t`` becomes the root
+    value of step ``t + 1``; reset rows excepted), stored once instead of twice."""
+    value = first.get(key)
+    chain = value.new_empty((value.shape[0], steps + 1, *value.shape[1:]))
+    chain[:, 0] = value
+    buffer.set(key, chain[:, :-1])
+    buffer.set(next_key, chain[:, 1:])
+
+
 def _flat(td: TensorDictBase) -> dict[str, torch.Tensor]:
     return {k: v.cpu() for k, v in td.flatten_keys("/").items()}
 
@@ -445,7 +459,11 @@ class ActiveIdTrainer:
         side being the same tensors as the root side. The entries of :attr:`rollout_exclude`
         (the targets in physical units, which nothing of the update reads: ~30 % of what a
         frame holds) are not stored; :func:`physical_targets` gives them back from the
-        normalized targets.
+        normalized targets. The identifier's GRU state is stored once per step
+        (:func:`_chain_over_time`): the root value of step ``t + 1`` is a view of the ``"next"``
+        value of step ``t``, so at the first step of an episode it holds the previous episode's
+        last state instead of zeros; the identifier zeroes its state wherever ``is_init`` is set,
+        so no loss or reward reads it there.
         """
         buffer: TensorDictBase | None = None
         shared: dict = {}
@@ -465,7 +483,12 @@ class ActiveIdTrainer:
                 td, td_next = self.env.step_and_maybe_reset(td)
                 if buffer is None:
                     shared = _constant_entries(td, constant)
-                    buffer = _empty_rollout(td.exclude(*shared, *skipped), steps)
+                    chained = [k for k in self._recurrent_keys() if k in td.keys(True)]
+                    nexts = [unravel_key(("next", k)) for k in chained]
+                    buffer = _empty_rollout(td.exclude(*shared, *skipped, *nexts), steps)
+                    for key, next_key in zip(chained, nexts, strict=True):
+                        _chain_over_time(buffer, key, next_key, td, steps)
+                    skipped += chained
                 for key, value in list(shared.items()):
                     if not _same_tensor(td.get(key), value):  # not shared after all: per step
                         buffer.set(key, _over_time(value, steps).clone())
@@ -637,6 +660,12 @@ class ActiveIdTrainer:
         (detached) for the explained variance."""
         if self._critic_values is not None:
             self._critic_values.append(output.get(self.ppo_loss.tensor_keys.value).detach())
+
+    def _recurrent_keys(self) -> list:
+        """Root keys of recurrent states whose ``"next"`` value becomes the next step's root
+        value (the identifier's GRU state)."""
+        key = self.identifier.keys.hidden
+        return [key if isinstance(key, tuple) else (key,)]
 
     def update_keys(self) -> list:
         """Rollout keys the PPO and identification losses read once GAE has run."""

@@ -288,10 +288,25 @@ def test_collect_equals_stacked_steps_and_shares_constants():
 
     assert batch.batch_size == reference.batch_size == torch.Size([4, 24])
     assert set(batch.keys(True, True)) == set(reference.keys(True, True))
+    hidden = keys.IDENTIFIER_HIDDEN
     for key in reference.keys(True, True):
-        assert torch.equal(batch.get(key), reference.get(key)), key
+        if key != hidden:
+            assert torch.equal(batch.get(key), reference.get(key)), key
     done = reference.get(("next", keys.DONE)).squeeze(-1)
     assert done[0, 2] and not done[1:, 2].any()  # the rollout crossed a partial reset
+    # The GRU state is stored once: the root of step t + 1 is the "next" of step t, also where an
+    # episode starts (there TorchRL's root holds zeros, which the identifier uses in their place).
+    root, nxt = batch.get(hidden), batch.get(("next", *hidden))
+    assert root.untyped_storage().data_ptr() == nxt.untyped_storage().data_ptr()
+    assert torch.equal(root[:, 1:], nxt[:, :-1])
+    is_init = reference.get(keys.IS_INIT).squeeze(-1)
+    assert is_init[0, 3] and is_init[0, 13] and is_init[1:, 10].all()
+    assert torch.equal(root[~is_init], reference.get(hidden)[~is_init])
+    assert not reference.get(hidden)[0, 3].any() and root[0, 3].any()
+    with torch.no_grad():
+        losses = [trainer.id_loss(b.clone()) for b in (batch, reference)]
+    for key in losses[1].keys():
+        assert torch.equal(losses[0].get(key), losses[1].get(key)), key
     for key in (keys.JOINT_MASK, keys.NOMINAL_JOINT_DESCRIPTION, ("next", *keys.JOINT_MASK)):
         assert batch.get(key).stride(1) == 0, key
     assert batch.get(keys.JOINT_STATE).stride(1) != 0
