@@ -485,7 +485,7 @@ class ActiveIdTrainer:
                     shared = _constant_entries(td, constant)
                     chained = [k for k in self._recurrent_keys() if k in td.keys(True)]
                     nexts = [unravel_key(("next", k)) for k in chained]
-                    buffer = _empty_rollout(td.exclude(*shared, *skipped, *nexts), steps)
+                    buffer = _empty_rollout(td.exclude(*shared, *skipped, *chained, *nexts), steps)
                     for key, next_key in zip(chained, nexts, strict=True):
                         _chain_over_time(buffer, key, next_key, td, steps)
                     skipped += chained
