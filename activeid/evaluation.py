@@ -29,7 +29,12 @@ from omegaconf import DictConfig
 
 from activeid import keys
 from activeid.descriptions import GENERAL_SLICES, GENERAL_UNITS, JOINT_SLICES, JOINT_UNITS
-from activeid.training import ActiveIdTrainer, make_env_from_cfg, physical_targets
+from activeid.training import (
+    INFERENCE_BATCH,
+    ActiveIdTrainer,
+    make_env_from_cfg,
+    rollout_field_errors,
+)
 
 PAPER_JOINT = (
     "rotor_inertia",
@@ -91,8 +96,6 @@ class EvalResult:
 @torch.no_grad()
 def evaluate_method(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> EvalResult:
     """Run one method's networks on a fresh held-out env for one episode and record errors."""
-    from activeid.modules.loss import physical_field_errors
-
     env = make_env_from_cfg(
         _with_envs(cfg, cfg.eval.num_embodiments * len(cfg.robots)), seed=cfg.eval.seed
     )
@@ -103,15 +106,7 @@ def evaluate_method(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> E
     # its GRU state; the reward module evaluates the heads on the "next" observations).
     trainer.reward(traj)
     nxt = traj.get("next")
-    errors = {
-        field: e.cpu()
-        for field, e in physical_field_errors(
-            nxt.get(keys.PRED_JOINT),
-            nxt.get(keys.PRED_GENERAL),
-            *physical_targets(nxt),
-            nxt.get(keys.JOINT_MASK),
-        ).items()
-    }
+    errors = {field: e.cpu() for field, e in rollout_field_errors(nxt, INFERENCE_BATCH).items()}
     done = traj.get(("next", keys.DONE))[..., 0]
     # A step is valid while no earlier step of the env ended an episode.
     valid = (done.long().cumsum(1) - done.long()) == 0

@@ -258,6 +258,36 @@ def physical_targets(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
     )
 
 
+def rollout_field_errors(
+    td: TensorDictBase,
+    max_batch: int | None = None,
+    prediction_keys: Sequence = (keys.PRED_JOINT, keys.PRED_GENERAL),
+) -> dict[str, torch.Tensor]:
+    """Per-sample absolute identification error of every description field, in physical units
+    (:func:`~activeid.modules.loss.physical_field_errors`), of the predictions (under
+    ``prediction_keys``: joint, general) and the targets of ``td`` (a rollout's ``"next"`` side
+    after r_id), over chunks of at most ``max_batch`` samples (whole leading-dimension rows;
+    ``None``: one chunk). Each chunk's temporaries (predictions and
+    targets in physical units, their differences) are each as large as its targets, so a
+    whole paper-scale rollout at once would need several times the rollout's memory.
+
+    Returns:
+        Field name -> ``td.batch_size`` error.
+    """
+    from activeid.modules.batching import apply_in_chunks
+    from activeid.modules.loss import physical_field_errors
+
+    def errors(part: TensorDictBase) -> TensorDictBase:
+        fields = physical_field_errors(
+            *(part.get(key) for key in prediction_keys),
+            *physical_targets(part),
+            part.get(keys.JOINT_MASK),
+        )
+        return TensorDict(fields, batch_size=part.batch_size)
+
+    return apply_in_chunks(errors, td, max_batch).to_dict()
+
+
 def _empty_rollout(step: TensorDictBase, steps: int) -> TensorDictBase:
     """An uninitialized ``(N, steps)`` tensordict with the entries of one ``(N,)`` step."""
     n = step.batch_size[0]
@@ -528,7 +558,12 @@ class ActiveIdTrainer:
         value_key = self.gae.tensor_keys.value
         for prefix in ((), ("next",)):
             part = batch.get(prefix) if prefix else batch
-            out = apply_in_chunks(self.critic, part.select(*self.critic.in_keys), INFERENCE_BATCH)
+            out = apply_in_chunks(
+                self.critic,
+                part.select(*self.critic.in_keys),
+                INFERENCE_BATCH,
+                out_keys=[value_key],
+            )
             batch.set((*prefix, value_key), out.get(value_key))
         return self.gae(batch)
 
@@ -677,7 +712,9 @@ class ActiveIdTrainer:
         unique = dict.fromkeys(k for k in wanted if not (isinstance(k, tuple) and k[0] == "next"))
         return list(unique)
 
-    def _prediction_keys(self) -> list:
+    def prediction_keys(self) -> list:
+        """The identifier's joint and general prediction keys (r_id writes them into a rollout's
+        ``"next"`` side)."""
         k = self.identifier.keys
         return [k.pred_joint, k.pred_general]
 
@@ -685,14 +722,7 @@ class ActiveIdTrainer:
     def robot_errors(self, batch: TensorDictBase) -> dict[str, float]:
         """Mean absolute identification error per robot and field (physical units), from the
         estimates after o_{t+1} over the batch."""
-        from activeid.modules.loss import physical_field_errors
-
-        nxt = batch.get("next")
-        errors = physical_field_errors(
-            *(nxt.get(k) for k in self._prediction_keys()),
-            *physical_targets(nxt),
-            nxt.get(keys.JOINT_MASK),
-        )
+        errors = rollout_field_errors(batch.get("next"), INFERENCE_BATCH, self.prediction_keys())
         rid = batch.get(keys.ROBOT_ID).flatten()
         names = self.base_env.robot_names
         # Per-robot sums on the device and one host read (not one per robot and field).
@@ -720,7 +750,7 @@ class ActiveIdTrainer:
         self.reward(batch)
         errors = self.robot_errors(batch)
         # The estimates r_id left in the rollout serve only those errors: free them for the update.
-        batch.get("next").exclude(*self._prediction_keys(), inplace=True)
+        batch.get("next").exclude(*self.prediction_keys(), inplace=True)
         t1 = time.perf_counter()
         metrics = self.update(batch)
         t_update = time.perf_counter() - t1

@@ -11,6 +11,7 @@ from contextvars import ContextVar
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 
 __all__ = ["JointLayout", "apply_in_chunks", "joint_groups", "run_joint_groups"]
 
@@ -25,27 +26,47 @@ def apply_in_chunks(
     module: Callable[[TensorDictBase], TensorDictBase],
     tensordict: TensorDictBase,
     max_batch: int | None,
+    out_keys: Sequence[NestedKey] | None = None,
 ) -> TensorDictBase:
     """``module(tensordict)`` computed over chunks of whole leading-dimension rows.
 
     Each call gets at most ``max_batch`` samples (the product of the batch dimensions) but at
-    least one row; the outputs are concatenated along the first dimension. For modules that treat
-    the rows independently, the result equals one call.
+    least one row; the outputs are written into one output of all ``N`` rows as they come (made
+    from the first chunk's output: no list of chunk outputs next to their concatenation, which
+    would hold the output twice). For modules that treat the rows independently, the result
+    equals one call.
 
     Args:
         module: A tensordict-in, tensordict-out callable (e.g. a ``TensorDictModule``).
         tensordict: The input; batch ``(N, ...)``.
         max_batch: Samples per call; ``None`` (or a 0-d batch): one call.
+        out_keys: Only these entries of the module's output are kept (default: all). A module
+            that writes into its input returns the inputs too, and gathering those would copy
+            them, expanding the ones stored once over time (stride-0 views) to full size.
 
     Returns:
         The module's output over all ``N`` rows.
     """
+
+    def call(part: TensorDictBase) -> TensorDictBase:
+        result = module(part)
+        return result if out_keys is None else result.select(*out_keys)
+
     if max_batch is None or tensordict.ndim == 0:
-        return module(tensordict)
+        return call(tensordict)
+    n = tensordict.shape[0]
     rows = max(1, max_batch // max(1, tensordict.batch_size[1:].numel()))
-    if rows >= tensordict.shape[0]:
-        return module(tensordict)
-    return torch.cat([module(chunk) for chunk in tensordict.split(rows)], 0)
+    if rows >= n:
+        return call(tensordict)
+    out = None
+    for start in range(0, n, rows):
+        part = call(tensordict[start : start + rows])
+        if out is None:
+            out = part.apply(
+                lambda v: v.new_empty((n, *v.shape[1:])), batch_size=[n, *part.batch_size[1:]]
+            )
+        out[start : start + rows] = part
+    return out
 
 
 @contextlib.contextmanager

@@ -32,7 +32,7 @@ from dataclasses import dataclass, fields
 from typing import Literal
 
 import torch
-from tensordict import TensorDictBase, unravel_key
+from tensordict import TensorDict, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.modules import set_recurrent_mode
@@ -74,8 +74,9 @@ class IdentificationReward(TensorDictModuleBase):
             ``"replace"`` (``reward = coef * r_id``).
         coef: Scale of r_id in ``reward`` for ``"add"`` and ``"replace"``.
         max_batch: At most this many samples (product of the batch dimensions) per identifier
-            call: the rollout is scored in chunks of whole leading-dimension rows, bounding the
-            memory of the per-joint head on large rollouts. ``None``: one call.
+            call and per error computation: the rollout is scored in chunks of whole
+            leading-dimension rows, bounding the memory of the per-joint head and of the errors'
+            temporaries on large rollouts. ``None``: one call.
 
     Raises:
         ValueError: For a non-positive temperature or an unknown mode.
@@ -203,9 +204,26 @@ class IdentificationReward(TensorDictModuleBase):
                 torch.zeros(*inputs.batch_size, 1, dtype=torch.bool, device=inputs.device),
             )
         with set_recurrent_mode(False):
-            out = apply_in_chunks(identifier, inputs, self.max_batch)
+            out = apply_in_chunks(
+                identifier,
+                inputs,
+                self.max_batch,
+                out_keys=[identifier.keys.pred_joint, identifier.keys.pred_general],
+            )
         tensordict.set(self.tensor_keys.pred_joint, out.get(identifier.keys.pred_joint))
         tensordict.set(self.tensor_keys.pred_general, out.get(identifier.keys.pred_general))
+
+    def _reward_of(self, inputs: TensorDictBase) -> TensorDictBase:
+        """r_id of a chunk of :meth:`forward`'s inputs."""
+        l_joint, l_general = identification_errors(
+            inputs.get("pred_joint"),
+            inputs.get("pred_general"),
+            inputs.get("true_joint"),
+            inputs.get("true_general"),
+            inputs.get("joint_mask").bool(),
+        )
+        r_id = identification_reward(l_joint, l_general, self.temperature)
+        return TensorDict({"reward_id": r_id}, batch_size=inputs.batch_size)
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -222,14 +240,14 @@ class IdentificationReward(TensorDictModuleBase):
         k = self.tensor_keys
         if self.identifier is not None:
             self._predict_next(tensordict)
-        l_joint, l_general = identification_errors(
-            self._get(tensordict, k.pred_joint),
-            self._get(tensordict, k.pred_general),
-            self._get(tensordict, k.true_joint),
-            self._get(tensordict, k.true_general),
-            self._get(tensordict, k.joint_mask).bool(),
+        names = ("pred_joint", "pred_general", "true_joint", "true_general", "joint_mask")
+        inputs = TensorDict(
+            {name: self._get(tensordict, getattr(k, name)) for name in names},
+            batch_size=tensordict.batch_size,
         )
-        r_id = identification_reward(l_joint, l_general, self.temperature)
+        # In chunks, like the predictions: the errors' temporaries are several (..., J, Dj)
+        # tensors, as large as the rollout's targets each.
+        r_id = apply_in_chunks(self._reward_of, inputs, self.max_batch).get("reward_id")
         tensordict.set(k.reward_id, r_id)
         if self.mode == "add":
             tensordict.set(k.reward, self._get(tensordict, k.reward) + self.coef * r_id)

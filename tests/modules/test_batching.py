@@ -115,3 +115,26 @@ def test_blocks_see_their_own_joints_and_outputs_are_padded(sequences) -> None:
     assert out.shape == mask.shape
     assert torch.equal(out[:2, :, 3:], torch.full((2, 4, 2), 7.0, dtype=out.dtype))
     assert torch.equal(out[:2, :, :3], torch.ones(2, 4, 3, dtype=out.dtype))
+
+
+def test_apply_in_chunks_keeps_the_out_keys_of_one_call() -> None:
+    """In chunks of rows, the module's output over all rows equals one call's; with ``out_keys``
+    only those entries come back (not the inputs a module writes beside them)."""
+    from tensordict import TensorDict
+
+    from activeid.modules.batching import apply_in_chunks
+
+    def module(td):
+        td.set("y", td.get("x").cumsum(1) * 2.0)
+        return td
+
+    x = torch.randn(5, 3, 2)
+    const = torch.randn(5, 1, 4).expand(5, 3, 4)  # stored once over time
+    td = TensorDict({"x": x, "c": const}, batch_size=[5, 3])
+    whole = module(td.clone())
+    for max_batch in (3, 6, 100):  # 1 row, 2 rows (the last chunk shorter), one call
+        out = apply_in_chunks(module, td.clone(), max_batch, out_keys=["y"])
+        assert set(out.keys()) == {"y"} and out.batch_size == td.batch_size
+        assert torch.equal(out.get("y"), whole.get("y"))
+    full = apply_in_chunks(module, td.clone(), 3)
+    assert set(full.keys()) == {"x", "c", "y"} and torch.equal(full.get("c"), const)

@@ -19,6 +19,7 @@ from activeid.training import (
     join_repeated,
     physical_targets,
     robot_minibatches,
+    rollout_field_errors,
     select_rows,
     split_repeated,
 )
@@ -481,6 +482,14 @@ def test_robot_errors_are_the_per_robot_means_of_the_field_errors():
         *physical_targets(nxt),
         nxt.get(keys.JOINT_MASK),
     )
+    # In chunks of one env's rows (how a paper-scale rollout is scored), the same errors (up to
+    # the order of vectorized float sums).
+    prediction_keys = trainer.prediction_keys()
+    for max_batch in (8, None):
+        chunked = rollout_field_errors(nxt, max_batch, prediction_keys)
+        assert chunked.keys() == errors.keys()
+        for field, e in errors.items():
+            torch.testing.assert_close(chunked[field], e, rtol=1e-6, atol=0.0, msg=field)
     rid = batch.get(keys.ROBOT_ID)
     assert len(logged) == 2 * len(errors)
     for r, name in enumerate(trainer.base_env.robot_names):
