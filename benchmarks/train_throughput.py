@@ -137,7 +137,18 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
     trainer.env.step_and_maybe_reset = timers["env"].wrap(trainer.env.step_and_maybe_reset)
     trainer.rollout_policy = timers["inference"].wrap(trainer.rollout_policy)
     trainer.base_env.refresh_pools()
-    batch = trainer.collect(cfg.collector.rollout_steps)
+    peaks: dict[str, float] = {}
+
+    def peak_of(name: str, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)``, recording the most GiB torch held during it (CUDA)."""
+        if dev.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(dev)
+        out = fn(*args)
+        if dev.type == "cuda":
+            peaks[name] = torch.cuda.max_memory_allocated(dev) / 2**30
+        return out
+
+    batch = peak_of("collect", trainer.collect, cfg.collector.rollout_steps)
     kb, largest = storage_per_frame(batch)
     print(
         f"  envs={cfg.env.num_envs}: the rollout holds {kb:.1f} KB per frame "
@@ -145,10 +156,18 @@ def measure(cfg_args: list[str], iterations: int, physics_steps: int) -> dict[st
         + ", ".join(f"{name} {size:.2f}" for name, size in largest),
         flush=True,
     )
-    timers["reward"].wrap(trainer.reward)(batch)
+    peak_of("reward", timers["reward"].wrap(trainer.reward), batch)
+    peak_of("errors", trainer.robot_errors, batch)  # as iteration_step: then the estimates go
+    batch.get("next").exclude(*trainer.prediction_keys(), inplace=True)
     # In place (update recomputes it): a clone would copy the stride-0 entries out T times.
-    timers["gae"].wrap(trainer.advantages)(batch)
-    timers["update"].wrap(trainer.update)(batch)
+    peak_of("gae", timers["gae"].wrap(trainer.advantages), batch)
+    peak_of("update", timers["update"].wrap(trainer.update), batch)
+    if peaks:
+        print(
+            f"  envs={cfg.env.num_envs}: torch peak GiB by phase of the instrumented iteration: "
+            + ", ".join(f"{name} {gib:.2f}" for name, gib in peaks.items()),
+            flush=True,
+        )
     del trainer.base_env.step_physics  # physics-only runs without the timer's synchronizations
     phys = physics_only(trainer, physics_steps)
     split = {k: v.total for k, v in timers.items()}
