@@ -84,15 +84,16 @@
 # thirteenth to seventeenth sessions got no machine (12, 13, 11, 12 and 13 refused starts). The eighteenth session's
 # H100 ran `memory` at 8192 envs, `savecache` and `base` in one call (from the precompiled cache: 95 s and 65 s), and
 # was taken back during the next (16384 envs). The nineteenth session got no machine (11 refused starts, 15:41 to
-# 16:52 UTC), nor did the twentieth (16 refused starts, 17:07 to 19:02 UTC), nor the twenty-first (12 refused starts, 19:22 to 21:17 UTC). Since
-# the twentieth session the rollout holds ~30 % less per frame (no physical targets) and an env count that does not
-# fit prints an out-of-memory row instead of ending the item; since the twenty-first, the GRU state is stored once
-# (6.2 -> 5.2 KB per frame), scoring a rollout (r_id, per-robot errors, GAE's critic pass) holds no rollout-sized
-# temporaries (the per-robot errors alone were ~10.6 KB per frame: ~21 GiB at 16384 envs), and train_throughput
-# prints torch's peak per phase: `memory` at 16384 now tells which phase sets the peak. With a short budget, take item 0 first in the wheel call (the two memory targets of
-# issue 6; `growth` runs 4096 envs for 15 timed iterations, so it also gives the end-to-end rate and the peak with the
-# new measure and replaces `base` there; with ~450 s left at the start, GROWTH_ITERS=3 growth alone fits). With the
-# precompiled cache carried, `warm` is no longer needed first:
+# 16:52 UTC), nor did the twentieth (16 refused starts, 17:07 to 19:02 UTC), nor the twenty-first (12 refused
+# starts, 19:22 to 21:17 UTC). Since the twentieth session the rollout holds ~30 % less per frame (no physical
+# targets) and an env count that does not fit prints an out-of-memory row instead of ending the item; since the
+# twenty-first, the GRU state is stored once (6.2 -> 5.2 KB per frame), scoring a rollout (r_id, per-robot errors,
+# GAE's critic pass) holds no rollout-sized temporaries (the per-robot errors alone were ~10.6 KB per frame: ~21 GiB
+# at 16384 envs), and train_throughput prints torch's peak per phase: `memory` at 16384 now tells which phase sets
+# the peak. With a short budget, take item 0 first in the wheel call (the two memory targets of issue 6; `growth`
+# runs 4096 envs for 15 timed iterations, so it also gives the end-to-end rate and the peak with the new measure and
+# replaces `base` there; with ~450 s left at the start, GROWTH_ITERS=3 growth alone fits). With the precompiled
+# cache carried, `warm` is no longer needed first:
 #   0. MEMORY_ENVS=16384 MEMORY_TIMEOUT=250 bash scripts/device_gpu_figures.sh memory growth   (~150 s + ~230 s)
 #      (growth was never measured: the earlier rows ran one timed iteration, whose growth column was 0 by construction)
 #   1. bash scripts/device_gpu_figures.sh base train_graph_step train_compile
