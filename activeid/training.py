@@ -36,6 +36,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictSequential
+from tensordict.utils import NestedKey
 from torchrl.envs import Compose, InitTracker
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
@@ -295,9 +296,9 @@ def _empty_rollout(step: TensorDictBase, steps: int) -> TensorDictBase:
 
 
 def _chain_over_time(
-    buffer: TensorDictBase, key: tuple, next_key: tuple, first: TensorDictBase, steps: int
+    buffer: TensorDictBase, key: NestedKey, first: TensorDictBase, steps: int
 ) -> None:
-    """Store ``key`` and ``next_key`` of an ``(N, steps)`` rollout as two views of one
+    """Store ``key`` and ``("next", key)`` of an ``(N, steps)`` rollout as two views of one
     ``(N, steps + 1)`` tensor, shifted by one step, its first row ``first``'s ``key``: what
     ``step_mdp`` does to a recurrent state (the ``"next"`` value of step ``t`` becomes the root
     value of step ``t + 1``; reset rows excepted), stored once instead of twice."""
@@ -305,7 +306,7 @@ def _chain_over_time(
     chain = value.new_empty((value.shape[0], steps + 1, *value.shape[1:]))
     chain[:, 0] = value
     buffer.set(key, chain[:, :-1])
-    buffer.set(next_key, chain[:, 1:])
+    buffer.set(unravel_key(("next", key)), chain[:, 1:])
 
 
 def _flat(td: TensorDictBase) -> dict[str, torch.Tensor]:
@@ -516,8 +517,8 @@ class ActiveIdTrainer:
                     chained = [k for k in self._recurrent_keys() if k in td.keys(True)]
                     nexts = [unravel_key(("next", k)) for k in chained]
                     buffer = _empty_rollout(td.exclude(*shared, *skipped, *chained, *nexts), steps)
-                    for key, next_key in zip(chained, nexts, strict=True):
-                        _chain_over_time(buffer, key, next_key, td, steps)
+                    for key in chained:
+                        _chain_over_time(buffer, key, td, steps)
                     skipped += chained
                 for key, value in list(shared.items()):
                     if not _same_tensor(td.get(key), value):  # not shared after all: per step
@@ -699,8 +700,7 @@ class ActiveIdTrainer:
     def _recurrent_keys(self) -> list:
         """Root keys of recurrent states whose ``"next"`` value becomes the next step's root
         value (the identifier's GRU state)."""
-        key = self.identifier.keys.hidden
-        return [key if isinstance(key, tuple) else (key,)]
+        return [self.identifier.keys.hidden]
 
     def update_keys(self) -> list:
         """Rollout keys the PPO and identification losses read once GAE has run."""
