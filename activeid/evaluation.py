@@ -106,7 +106,12 @@ def evaluate_method(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> E
     # its GRU state; the reward module evaluates the heads on the "next" observations).
     trainer.reward(traj)
     nxt = traj.get("next")
-    errors = {field: e.cpu() for field, e in rollout_field_errors(nxt, INFERENCE_BATCH).items()}
+    errors = {
+        field: e.cpu()
+        for field, e in rollout_field_errors(
+            nxt, INFERENCE_BATCH, trainer.prediction_keys()
+        ).items()
+    }
     done = traj.get(("next", keys.DONE))[..., 0]
     # A step is valid while no earlier step of the env ended an episode.
     valid = (done.long().cumsum(1) - done.long()) == 0

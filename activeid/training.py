@@ -289,6 +289,14 @@ def rollout_field_errors(
     return apply_in_chunks(errors, td, max_batch).to_dict()
 
 
+def _under_next(key: NestedKey) -> NestedKey:
+    """``key`` relative to the ``"next"`` entry: ``("next", "a", "b")`` -> ``("a", "b")``."""
+    key = unravel_key(key)
+    if not (isinstance(key, tuple) and key[0] == "next"):
+        raise ValueError(f"{key} is not a key under 'next'.")
+    return key[1] if len(key) == 2 else key[1:]
+
+
 def _empty_rollout(step: TensorDictBase, steps: int) -> TensorDictBase:
     """An uninitialized ``(N, steps)`` tensordict with the entries of one ``(N,)`` step."""
     n = step.batch_size[0]
@@ -713,10 +721,10 @@ class ActiveIdTrainer:
         return list(unique)
 
     def prediction_keys(self) -> list:
-        """The identifier's joint and general prediction keys (r_id writes them into a rollout's
-        ``"next"`` side)."""
-        k = self.identifier.keys
-        return [k.pred_joint, k.pred_general]
+        """Keys, under a rollout's ``"next"`` side, of the joint and general estimates r_id
+        writes there (its ``pred_*`` keys, whatever they are set to)."""
+        k = self.reward.tensor_keys
+        return [_under_next(k.pred_joint), _under_next(k.pred_general)]
 
     @torch.no_grad()
     def robot_errors(self, batch: TensorDictBase) -> dict[str, float]:

@@ -496,3 +496,20 @@ def test_robot_errors_are_the_per_robot_means_of_the_field_errors():
         for field, e in errors.items():
             expected = e[rid == r].double().mean().item()
             assert logged[f"{name}/error_{field}"] == pytest.approx(expected, rel=1e-6), field
+
+
+def test_robot_errors_read_the_estimates_where_the_reward_writes_them():
+    """With r_id's prediction keys moved, the trainer's error logs follow them: the same
+    errors, and nothing left under the identifier's default keys."""
+    trainer = ActiveIdTrainer(load_cfg(CONFIG, [*TINY, "env.num_envs=4", "logger.backend=''"]))
+    batch = trainer.collect(8)
+    moved = batch.clone()
+    trainer.reward(batch)
+    expected = trainer.robot_errors(batch)
+    trainer.reward.set_keys(
+        pred_joint=("next", "estimate", "joint"), pred_general=("next", "estimate", "general")
+    )
+    assert trainer.prediction_keys() == [("estimate", "joint"), ("estimate", "general")]
+    trainer.reward(moved)
+    assert trainer.identifier.keys.pred_joint not in moved.get("next").keys(True)
+    assert trainer.robot_errors(moved) == pytest.approx(expected, rel=1e-6)
