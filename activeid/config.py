@@ -117,6 +117,7 @@ class OptimCfg:
     lr: float = 4e-4
     anneal_lr: bool = True
     max_grad_norm: float = 5.0
+    """Largest gradient norm of each network (identifier, actor, critic: clipped one by one)."""
 
 
 @dataclass

@@ -17,7 +17,8 @@ Per iteration:
 3. GAE (TorchRL): ``terminated`` cuts the bootstrap, truncation bootstraps from V(o_{t+1}).
 4. ``ppo_epochs`` epochs over ``num_minibatches`` groups of whole env sequences: ClipPPOLoss on the
    flattened group, IdentificationLoss on the ``(n, T)`` sequences (truncated BPTT from the stored
-   start state), summed ``loss_*`` entries, one backward, one Adam step with gradient clipping.
+   start state), summed ``loss_*`` entries, one backward, each network's gradient clipped by its
+   own norm, one Adam step.
 
 Under ``torchrun`` (:mod:`activeid.distributed`) every process runs this loop on its own
 ``env.num_envs / world_size`` envs and seed stream; the gradients are averaged over the processes
@@ -404,9 +405,16 @@ class ActiveIdTrainer:
             mode="add",
             max_batch=INFERENCE_BATCH,
         )
-        params = list(self.identifier.parameters())
+        # Each network's gradient is clipped by its own norm, as separate optimizers would: under
+        # one global norm the critic's (often 10x the others) shrinks the identifier's and the
+        # actor's steps by a factor that changes from minibatch to minibatch.
+        self.clip_groups = {"identifier": list(self.identifier.parameters())}
         if actions == "policy":
-            params += list(self.actor.parameters()) + list(self.critic.parameters())
+            self.clip_groups["actor"] = list(self.actor.parameters())
+            self.clip_groups["critic"] = list(self.critic.parameters())
+        params = [p for group in self.clip_groups.values() for p in group]
+        if len({id(p) for p in params}) != len(params):
+            raise AssertionError("the identifier, actor and critic must not share parameters")
         self.params = params
         cuda = self.device.type == "cuda"
         # A captured step reads the learning rate from a device tensor, so annealing needs no
@@ -427,6 +435,7 @@ class ActiveIdTrainer:
             )
         #: The joint layout the graph step is (to be) captured with; False until the first step.
         self._graph_layout: JointLayout | None | bool = False
+        self._graph_batch: torch.Size | None = None  # the minibatch shape the graph holds
         n, t = cfg.env.num_envs, cfg.collector.rollout_steps
         self.frames_per_iteration = n * t  # over all ranks: env.num_envs is the total
         self.total_iterations = max(1, cfg.collector.total_frames // self.frames_per_iteration)
@@ -646,12 +655,13 @@ class ActiveIdTrainer:
         and a failed capture falls back to eager steps with a warning."""
         if self._graph_step is not None:
             if self._graph_layout is False:
-                self._graph_layout = layout
-            if layout == self._graph_layout:
+                self._graph_layout, self._graph_batch = layout, sub.batch_size
+            # Uneven minibatches (num_envs not a multiple of num_minibatches) run eagerly.
+            if layout == self._graph_layout and sub.batch_size == self._graph_batch:
                 stream = current_cuda_stream(self.device)
                 try:
                     return dict(self._graph_step(split_repeated(sub)).items())
-                except (RuntimeError, ValueError) as err:  # capture failed, or another shape
+                except (RuntimeError, ValueError) as err:  # the capture failed
                     recover_from_failed_capture(self.device, stream)
                     warnings.warn(
                         f"CUDA-graph capture of the update step failed ({err}); running it eagerly",
@@ -693,10 +703,14 @@ class ActiveIdTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         distributed.all_reduce_grads(self.params)  # mean over ranks (no-op in one process)
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.optim.max_grad_norm)
+        norms = {
+            name: torch.nn.utils.clip_grad_norm_(group, cfg.optim.max_grad_norm).detach().float()
+            for name, group in self.clip_groups.items()
+        }
         self.optimizer.step()
         out = {k: v.detach().float().mean() for k, v in losses.items()}
-        out["grad_norm"] = grad_norm.detach().float()
+        out["grad_norm"] = torch.stack(list(norms.values())).square().sum().sqrt()
+        out.update({f"grad_norm_{name}": norm for name, norm in norms.items()})
         return TensorDict(out, batch_size=[], device=self.device)
 
     def _keep_critic_value(self, module: Any, args: Any, output: TensorDictBase) -> None:

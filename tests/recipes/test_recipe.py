@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from activeid import keys
@@ -213,6 +214,31 @@ def test_failed_update_capture_falls_back_to_the_eager_step() -> None:
         assert torch.equal(out["loss_identification"], ref["loss_identification"])
     for a, b in zip(tried.params, plain.params, strict=True):
         assert torch.equal(a, b)
+
+
+def test_graphed_update_runs_a_minibatch_of_another_shape_eagerly() -> None:
+    """The CUDA-graph update step holds the shape of the first minibatch it ran; an uneven last
+    minibatch (env.num_envs not a multiple of loss.num_minibatches) runs eagerly and leaves the
+    graph in use for the next even one."""
+    cfg = load_cfg(CONFIG, [*TINY, "env.num_envs=3", "logger.backend=''"])
+    trainer = ActiveIdTrainer(cfg)
+    replayed = []
+
+    def graph_step(packed):
+        replayed.append(packed.batch_size)
+        return TensorDict({"loss_identification": torch.zeros(())}, batch_size=[])
+
+    trainer._graph_step = graph_step
+    batch = trainer.collect(cfg.collector.rollout_steps)
+    trainer.reward(batch)
+    batch = trainer.update_batch(batch)
+    [(two, _), (one, _)] = trainer.minibatch_indices(torch.arange(3), 2)
+    assert (len(two), len(one)) == (2, 1)
+    trainer.minibatch_step(select_rows(batch, two))
+    eager = trainer.minibatch_step(select_rows(batch, one))
+    trainer.minibatch_step(select_rows(batch, two))
+    assert replayed == [torch.Size([2])] * 2  # the packed minibatch: (rows,)
+    assert trainer._graph_step is graph_step and "loss_objective" in eager
 
 
 def test_portable_checkpoint_resumes_networks_with_fresh_envs(tmp_path: Path) -> None:
@@ -513,3 +539,34 @@ def test_robot_errors_read_the_estimates_where_the_reward_writes_them():
     trainer.reward(moved)
     assert trainer.identifier.keys.pred_joint not in moved.get("next").keys(True)
     assert trainer.robot_errors(moved) == pytest.approx(expected, rel=1e-6)
+
+
+def test_each_network_is_clipped_by_its_own_gradient_norm():
+    """optim.max_grad_norm bounds each network's gradient on its own: a critic gradient above
+    the bound is scaled down to it while the identifier's, below it, is left as it is (under one
+    global norm the critic's would scale the identifier's too)."""
+    trainer = ActiveIdTrainer(load_cfg(CONFIG, [*TINY, "env.num_envs=4", "logger.backend=''"]))
+    batch = trainer.collect(8)
+    trainer.reward(batch)
+    sub = select_rows(trainer.update_batch(batch), torch.tensor([0, 2]))
+
+    def post_clip_norm(name: str) -> float:
+        grads = [p.grad for p in trainer.clip_groups[name] if p.grad is not None]
+        return torch.linalg.vector_norm(torch.cat([g.flatten() for g in grads])).item()
+
+    from omegaconf import read_write
+
+    with read_write(trainer.cfg):
+        trainer.cfg.optim.max_grad_norm = 1e9
+    first = trainer.minibatch_step(sub)
+    assert first["grad_norm_critic"] > 4 * first["grad_norm_identifier"]
+    bound = (first["grad_norm_critic"] * first["grad_norm_identifier"]).sqrt().item()
+    with read_write(trainer.cfg):
+        trainer.cfg.optim.max_grad_norm = bound
+    out = trainer.minibatch_step(sub)
+    assert out["grad_norm_identifier"] < bound < out["grad_norm_critic"]
+    assert post_clip_norm("identifier") == pytest.approx(out["grad_norm_identifier"].item(), 1e-4)
+    assert post_clip_norm("critic") == pytest.approx(bound, rel=1e-4)
+    assert post_clip_norm("actor") <= bound * (1 + 1e-4)
+    total = torch.stack([out[f"grad_norm_{n}"] for n in ("identifier", "actor", "critic")])
+    assert out["grad_norm"].item() == pytest.approx(total.norm().item(), rel=1e-5)
