@@ -3,7 +3,8 @@
 A checkpoint is a nested dict of tensors and plain Python values (saved with ``torch.save`` and
 loaded with ``torch.load(weights_only=True)``, so loading a file runs no pickled code). It is
 written to a temporary file in the same folder, flushed and fsynced, then renamed over the target
-(``os.replace`` is atomic on POSIX): a run killed mid-write leaves the previous checkpoint intact.
+(``os.replace`` is atomic on POSIX), and the folder is fsynced: a run killed mid-write leaves the
+previous checkpoint intact.
 """
 
 from __future__ import annotations
@@ -32,7 +33,21 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    _fsync_folder(path.parent)
     return path
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (after a power loss the folder could otherwise still
+    name the previous file). A no-op where folders cannot be opened (Windows)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -40,11 +55,19 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
     Raises:
         FileNotFoundError: When ``path`` does not exist.
+        ValueError: When ``path`` is not a checkpoint (not a torch file, or one that holds more
+            than tensors and plain values).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    return torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several kinds (unpickling, zip, EOF, runtime)
+        raise ValueError(f"{path} is not a checkpoint ({type(err).__name__})") from err
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} is not a checkpoint (it holds a {type(state).__name__})")
+    return state
 
 
 class StopRequest:

@@ -9,7 +9,9 @@ types and bad values raise :class:`ConfigError` with a one-line message.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import difflib
+import importlib.util
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +59,9 @@ class IdentifierCfg:
     num_slots: int = 64
     joint_latent_dim: int = 4
     encoder_hidden: int = 256
+    """Width of the embedding between the joint encoder and the GRU (the GRU's input;
+    ``IdentificationNet(embed_dim=...)``). The encoder's attention MLP is ``num_slots`` wide, as
+    in URMA."""
     gru_hidden: int = 256
     decoder_hidden: int = 128
     recurrent_backend: str = "pad"
@@ -87,7 +92,7 @@ class LossCfg:
     """Optimizer steps per epoch. Each step's minibatch is ``1/num_minibatches`` of the envs; with
     several processes every process takes that share of its own envs and the gradients are averaged,
     so one step sees the union (``num_envs / num_minibatches`` envs in all) at any process count.
-    Capped at the envs per process."""
+    At most ``env.num_envs``; under ``torchrun`` capped at the envs per process."""
     normalize_advantage: bool = True
     """Standardize the advantage per minibatch (with several processes: with the mean and std over
     the union of the processes' minibatches)."""
@@ -155,6 +160,23 @@ class EvalCfg:
 
 
 @dataclass
+class MjcfRobotCfg:
+    """``mjcf.<name>``: what a user's MJCF robot (``robots=[path/to/<name>.xml]``) cannot say
+    itself (:func:`activeid.robots.get_robot`'s arguments)."""
+
+    trunk: str = ""
+    """The free-floating root body ('': the body of the file's only free joint)."""
+    foot_geoms: list[str] = field(default_factory=list)
+    """Names of the foot collision geoms."""
+    kp: float = 40.0
+    kd: float = 1.0
+    action_scale: float = 0.5
+    max_velocity: float = 20.0
+    max_torque: float | None = None
+    """Torque limit (N m) of joints whose file gives none (None: such joints are an error)."""
+
+
+@dataclass
 class ExperimentCfg:
     """The whole recipe configuration."""
 
@@ -162,6 +184,9 @@ class ExperimentCfg:
     device: str = "cpu"
     seed: int = 0
     robots: list[str] = field(default_factory=lambda: ["go2", "anymal_c", "g1", "t1"])
+    mjcf: dict[str, MjcfRobotCfg] = field(default_factory=dict)
+    """Options of the MJCF robots in ``robots``, by file name without ``.xml``:
+    ``robots=[go2,path/to/my_robot.xml] mjcf.my_robot.foot_geoms=[FL,FR,RL,RR]``."""
     resume: str = ""
     checkpoint_path: str = ""
     compile: bool = False
@@ -196,6 +221,18 @@ class ExperimentCfg:
     eval: EvalCfg = field(default_factory=EvalCfg)
 
 
+def _dotlist(argv: list[str]) -> DictConfig:
+    """``key=value`` items as a config; ``robots=go2`` or ``robots=go2,g1`` (no brackets) read as
+    the list they mean."""
+    items = []
+    for item in argv:
+        key, _, value = item.partition("=")
+        if key == "robots" and value and not value.startswith("["):
+            item = f"robots=[{value}]"
+        items.append(item)
+    return OmegaConf.from_dotlist(items)
+
+
 def _one_line(err: Exception) -> str:
     message = " ".join(str(err).split("\n")[0].split())
     key = getattr(err, "full_key", None)
@@ -222,8 +259,10 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError("robots must name at least one robot")
     for r in cfg.robots:
         if r not in ROBOT_NAMES and not str(r).endswith(".xml"):
+            close = difflib.get_close_matches(str(r).lower(), ROBOT_NAMES, n=1)
+            hint = f"did you mean {close[0]}? " if close else ""
             raise ConfigError(
-                f"unknown robot {r!r}; known robots: {', '.join(ROBOT_NAMES)} "
+                f"unknown robot {r!r}; {hint}known robots: {', '.join(ROBOT_NAMES)} "
                 "(or an MJCF .xml path)"
             )
     if cfg.env.num_envs < len(cfg.robots):
@@ -231,10 +270,38 @@ def validate(cfg: DictConfig) -> None:
             f"env.num_envs={cfg.env.num_envs} must be at least the number of robots "
             f"({len(cfg.robots)})"
         )
-    if cfg.env.num_envs % cfg.loss.num_minibatches and cfg.loss.num_minibatches > cfg.env.num_envs:
+    if cfg.loss.num_minibatches > cfg.env.num_envs:
         raise ConfigError(
-            "loss.num_minibatches must not exceed env.num_envs (minibatches are groups of envs)"
+            f"loss.num_minibatches={cfg.loss.num_minibatches} must not exceed "
+            f"env.num_envs={cfg.env.num_envs} (minibatches are groups of envs): lower it"
         )
+    stems = {Path(str(r)).stem for r in cfg.robots if str(r).endswith(".xml")}
+    for name in cfg.mjcf:
+        if name not in stems:
+            raise ConfigError(
+                f"mjcf.{name}: robots has no MJCF file {name}.xml "
+                f"(MJCF robots: {', '.join(sorted(stems)) or 'none'})"
+            )
+    if len(set(cfg.robots)) != len(cfg.robots):
+        twice = sorted({r for r in cfg.robots if list(cfg.robots).count(r) > 1})
+        raise ConfigError(f"robots names {', '.join(twice)} more than once")
+    try:
+        EnvOptions(**{f.name: cfg.env[f.name] for f in fields(EnvOptions)}).check()
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+    ranges = {
+        "loss.gamma": (0 < cfg.loss.gamma <= 1, "in (0, 1]"),
+        "loss.lmbda": (0 <= cfg.loss.lmbda <= 1, "in [0, 1]"),
+        "loss.clip_epsilon": (cfg.loss.clip_epsilon > 0, "> 0"),
+        "loss.entropy_coef": (cfg.loss.entropy_coef >= 0, ">= 0"),
+        "loss.critic_coef": (cfg.loss.critic_coef >= 0, ">= 0"),
+        "loss.identification_coef": (cfg.loss.identification_coef >= 0, ">= 0"),
+        "optim.max_grad_norm": (cfg.optim.max_grad_norm > 0, "> 0"),
+        "collector.run_iterations": (cfg.collector.run_iterations >= 0, ">= 0 (0: no limit)"),
+    }
+    for name, (ok, bound) in ranges.items():
+        if not ok:
+            raise ConfigError(f"{name}={OmegaConf.select(cfg, name)} must be {bound}")
     positive = {
         "collector.rollout_steps": cfg.collector.rollout_steps,
         "collector.total_frames": cfg.collector.total_frames,
@@ -262,10 +329,38 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(
             f"logger.backend={cfg.logger.backend!r}; choose csv, tensorboard or '' (none)"
         )
+    if cfg.logger.backend == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
+        raise ConfigError(
+            "logger.backend=tensorboard needs the tensorboard package (pip install tensorboard); "
+            "logger.backend=csv needs nothing"
+        )
     try:
         RandomizationCfg(**OmegaConf.to_container(cfg.randomization, resolve=True))
     except ValueError as err:
         raise ConfigError(_one_line(err)) from err
+
+
+#: Keys that say where a run is, not what it computes: not reported as changed on resume.
+_WHERE_KEYS = ("resume", "checkpoint_path", "logger", "checkpoint", "eval")
+
+
+def changed_keys(saved: dict[str, Any] | DictConfig, cfg: DictConfig) -> list[str]:
+    """``key (saved -> now)`` for every setting of ``cfg`` that differs from ``saved`` (a
+    checkpoint's configuration), bookkeeping keys (folders, logging, checkpointing) left out."""
+    old = OmegaConf.to_container(OmegaConf.create(saved), resolve=True)
+    new = OmegaConf.to_container(cfg, resolve=True)
+
+    def walk(a: Any, b: Any, prefix: str) -> list[str]:  # noqa: ANN401
+        if isinstance(a, dict) and isinstance(b, dict):
+            return [
+                change
+                for key in sorted(set(a) | set(b), key=str)
+                if not (not prefix and key in _WHERE_KEYS)
+                for change in walk(a.get(key), b.get(key), f"{prefix}{key}.")
+            ]
+        return [] if a == b else [f"{prefix[:-1]} ({a} -> {b})"]
+
+    return walk(old, new, "")
 
 
 def saved_cfg(saved: dict[str, Any], argv: list[str] | None = None) -> DictConfig:
@@ -291,7 +386,7 @@ def saved_cfg(saved: dict[str, Any], argv: list[str] | None = None) -> DictConfi
         return out
 
     try:
-        cfg = OmegaConf.merge(schema, known(schema, saved, ""), OmegaConf.from_dotlist(argv or []))
+        cfg = OmegaConf.merge(schema, known(schema, saved, ""), _dotlist(argv or []))
     except OmegaConfBaseException as err:
         raise ConfigError(_one_line(err)) from err
     validate(cfg)
@@ -311,7 +406,7 @@ def load_cfg(yaml_path: str | Path | None, argv: list[str] | None = None) -> Dic
     argv = list(argv or [])
     try:
         cfg = OmegaConf.structured(ExperimentCfg)
-        cli = OmegaConf.from_dotlist(argv)
+        cli = _dotlist(argv)
         layers: list[Any] = []
         if yaml_path is not None:
             layers.append(OmegaConf.load(yaml_path))

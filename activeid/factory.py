@@ -4,15 +4,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import fields
+from pathlib import Path
 from typing import Any
 
 from activeid.envs.legged_env import EnvCfg, LeggedEnv
 from activeid.randomization import RandomizationCfg
+from activeid.robots import RobotSpec
 
 
 def make_env(
     backend: str = "mujoco",
-    robots: Sequence[str] = ("go2",),
+    robots: str | Path | RobotSpec | Sequence[str | Path | RobotSpec] = ("go2",),
     num_envs: int = 4,
     device: str = "cpu",
     seed: int = 0,
@@ -26,7 +28,9 @@ def make_env(
 
     Args:
         backend: ``"mujoco"`` (CPU MuJoCo) or ``"warp"`` (MuJoCo-Warp).
-        robots: Registered robot names or MJCF paths; envs are split among them.
+        robots: Registered robot names, MJCF paths or :class:`~activeid.robots.RobotSpec` objects
+            (``get_robot(path, foot_geoms=...)``: an MJCF file with its options), or one of them;
+            envs are split among them.
         num_envs: Total number of envs.
         device: Torch device (``"cuda"`` for warp on a GPU).
         seed: Seed of the env's generator.
@@ -41,11 +45,14 @@ def make_env(
     unknown = set(env_options) - valid
     if unknown:
         raise TypeError(f"unknown env option(s) {sorted(unknown)}; valid: {sorted(valid)}")
+    if isinstance(robots, (str, Path, RobotSpec)):
+        robots = (robots,)
+    robots = tuple(r if isinstance(r, RobotSpec) else str(r) for r in robots)
     if isinstance(randomization, dict):
         randomization = RandomizationCfg(**randomization)
     cfg = EnvCfg(
         num_envs=num_envs,
-        robots=tuple(robots),
+        robots=robots,
         randomization=randomization or RandomizationCfg(),
         **env_options,
     )

@@ -72,7 +72,7 @@ def make_env_from_cfg(
     if num_envs is not None:
         env_kwargs["num_envs"] = num_envs
     env_cfg = EnvCfg(
-        robots=tuple(robots if robots is not None else cfg.robots),
+        robots=tuple(_robot_spec(cfg, r) for r in (robots if robots is not None else cfg.robots)),
         randomization=RandomizationCfg(**OmegaConf.to_container(cfg.randomization, resolve=True)),
         **env_kwargs,
     )
@@ -82,6 +82,24 @@ def make_env_from_cfg(
         device=cfg.device if device is None else device,
         seed=cfg.seed if seed is None else seed,
     )
+
+
+def _robot_spec(cfg: DictConfig, robot: str) -> Any:  # noqa: ANN401
+    """A robot of ``cfg.robots`` as :class:`~activeid.envs.legged_env.LeggedEnv` takes it: the
+    name, or an MJCF file's :class:`~activeid.robots.RobotSpec` with its ``cfg.mjcf`` options."""
+    from pathlib import Path
+
+    from activeid.robots import get_robot
+
+    options = None
+    if str(robot).endswith(".xml"):
+        options = cfg.get("mjcf", {}).get(Path(str(robot)).stem)
+    if options is None:
+        return robot
+    options = OmegaConf.to_container(options, resolve=True)
+    options["trunk"] = options["trunk"] or None
+    options["foot_geoms"] = tuple(options["foot_geoms"])
+    return get_robot(robot, **options)
 
 
 def make_networks(cfg: DictConfig) -> tuple[Any, Any, Any]:
@@ -774,6 +792,7 @@ class ActiveIdTrainer:
         # The estimates r_id left in the rollout serve only those errors: free them for the update.
         batch.get("next").exclude(*self.prediction_keys(), inplace=True)
         t1 = time.perf_counter()
+        lr = self._lr()  # the rate this update steps with (update() sets it)
         metrics = self.update(batch)
         t_update = time.perf_counter() - t1
         self.iteration += 1
@@ -787,7 +806,7 @@ class ActiveIdTrainer:
                 "terminated_fraction": float(nxt.get(keys.TERMINATED).float().mean()),
                 "nan_resets": float(nxt.get(keys.NAN_RESETS).sum()),
                 "overflow_resets": float(nxt.get(keys.OVERFLOW_RESETS).sum()),
-                "lr": self._lr(),
+                "lr": lr,
                 "steps_per_s": self.frames_per_iteration / max(t_collect + t_update, 1e-9),
                 "collect_steps_per_s": self.frames_per_iteration / max(t_collect, 1e-9),
                 "frames": float(self.frames),

@@ -45,6 +45,13 @@ def main(argv: list[str]) -> int:
         )
         return 2
     methods = extra.get("methods", ",".join(METHODS)).split(",")
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        print(
+            f"error: unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}",
+            file=sys.stderr,
+        )
+        return 2
     if cfg.eval.baseline_iterations <= 0:  # give the baselines' identifiers the active run's budget
         cfg.eval.baseline_iterations = int(state["iteration"])
     budget = {

@@ -12,7 +12,10 @@ processes (activeid/distributed.py); only rank 0 logs, shows the progress bar an
 
 Configuration: recipes/configs/ppo_active_id.yaml (+ .warp.yaml for backend=warp) and the schema
 in activeid/config.py. Writes to logger.log_dir/logger.exp_name: the effective config, CSV (or
-TensorBoard) scalars and checkpoints (atomic; also on SIGINT/SIGTERM).
+TensorBoard) scalars and checkpoints (atomic; also on SIGINT/SIGTERM). A new run never writes into
+a folder that holds another run: it takes the next free name (exp_name_1, exp_name_2, ...).
+resume=PATH continues the checkpoint's run with the checkpoint's configuration; key=value items
+change it (e.g. collector.total_frames=... to train longer).
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ from tqdm import tqdm
 
 from activeid import distributed
 from activeid.checkpoint import StopRequest, load_checkpoint, save_checkpoint
-from activeid.config import ConfigError, load_cfg
+from activeid.config import ConfigError, changed_keys, load_cfg, saved_cfg
+from activeid.robots.builder import RobotModelError
 from activeid.training import ActiveIdTrainer
 
 CONFIG = Path(__file__).resolve().parent / "configs" / "ppo_active_id.yaml"
@@ -33,19 +37,78 @@ SUMMARY = ("reward_id", "mse_joint", "mse_general", "steps_per_s")
 
 
 def main(argv: list[str]) -> int:
+    if {"-h", "--help", "help"} & set(argv):
+        print(__doc__.strip())
+        return 0
+    state = None
     try:
-        cfg = load_cfg(CONFIG, argv)
+        resume = dict(a.split("=", 1) for a in argv if "=" in a).get("resume", "")
+        if resume:
+            state = _load_resumable(resume)
+            cfg = saved_cfg(state["config"], argv)
+        else:
+            cfg = load_cfg(CONFIG, argv)
         distributed.init(cfg.device)  # joins torchrun's process group when WORLD_SIZE > 1
+        if state is None and distributed.is_main():
+            cfg = _in_a_fresh_folder(cfg)
+        OmegaConf.set_readonly(cfg, True)
         trainer = ActiveIdTrainer(cfg)
-    except ConfigError as err:
+        if state is not None:
+            _restore(trainer, state, resume)
+    except (ConfigError, RobotModelError) as err:
         if distributed.is_main():
-            print(f"config error: {err}", file=sys.stderr)
+            kind = "config error" if isinstance(err, ConfigError) else "robot error"
+            print(f"{kind}: {' '.join(str(err).split())}", file=sys.stderr)
         distributed.teardown()
         return 2
     try:
         return train(cfg, trainer)
     finally:
         distributed.teardown()
+
+
+def _load_resumable(path: str) -> dict:
+    """The checkpoint at ``path``, or a one-line :class:`ConfigError`."""
+    try:
+        state = load_checkpoint(path)
+    except (FileNotFoundError, ValueError) as err:
+        raise ConfigError(f"resume={path}: {err}") from err
+    if "config" not in state:
+        raise ConfigError(f"resume={path} is not a checkpoint of this recipe (no config)")
+    return state
+
+
+def _restore(trainer: ActiveIdTrainer, state: dict, path: str) -> None:
+    """Load ``state`` into ``trainer``; a checkpoint that does not fit its configuration is a
+    :class:`ConfigError` naming the settings changed from the checkpoint's."""
+    changed = changed_keys(state["config"], trainer.cfg)
+    try:
+        trainer.load_state_dict(state)
+    except (RuntimeError, ValueError, KeyError) as err:
+        detail = " ".join(str(err).split())[:200]
+        raise ConfigError(
+            f"resume={path} does not fit this configuration ({detail}); changed from the "
+            f"checkpoint's: {', '.join(changed) or 'nothing'}"
+        ) from err
+    if changed and distributed.is_main():
+        print(f"note: resuming with settings changed from the checkpoint's: {', '.join(changed)}")
+
+
+def _in_a_fresh_folder(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with ``logger.exp_name`` moved to the next free name (``<name>_1``, ...) if its
+    run folder already holds files, so that a new run never overwrites another's checkpoint and
+    appends to its logs."""
+    if cfg.checkpoint_path:
+        return cfg
+    root, name = Path(cfg.logger.log_dir), cfg.logger.exp_name
+    free, k = name, 0
+    while (root / free).is_dir() and any((root / free).iterdir()):
+        k += 1
+        free = f"{name}_{k}"
+    if free == name:
+        return cfg
+    print(f"note: {root / name} holds another run; this one writes to {root / free}")
+    return OmegaConf.merge(cfg, {"logger": {"exp_name": free}})
 
 
 def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
@@ -55,11 +118,9 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
     if main_rank:
         run_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
-    if cfg.resume:
-        trainer.load_state_dict(load_checkpoint(cfg.resume))
-        if main_rank:
-            at = f"iteration {trainer.iteration} ({trainer.frames} frames)"
-            print(f"resumed from {cfg.resume} at {at}")
+    if cfg.resume and main_rank:
+        at = f"iteration {trainer.iteration} ({trainer.frames} frames)"
+        print(f"resumed from {cfg.resume} at {at}")
     logger = None
     if cfg.logger.backend and main_rank:
         from torchrl.record.loggers import get_logger

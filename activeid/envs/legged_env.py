@@ -46,7 +46,7 @@ from activeid.envs.observations import general_state, joint_state, trunk_height_
 from activeid.ground_truth import GroundTruth
 from activeid.pool import EmbodimentPool, embodiment_targets, entry_model_fields
 from activeid.randomization import EmbodimentSampler, RandomizationCfg
-from activeid.robots import get_robot
+from activeid.robots import RobotSpec, get_robot
 from activeid.robots.builder import CONTROL_DT, SUBSTEPS
 from activeid.robots.model import RobotModel, load_robot_model
 from activeid.tensors import foreach_clone, masked_write
@@ -124,6 +124,20 @@ class EnvOptions:
     compile_step: bool = False
     compile_backend: str = "inductor"
 
+    def check(self) -> None:
+        """Raise ``ValueError`` naming the first option outside its range (``env.<name>``)."""
+        bounds = {
+            "num_envs": (self.num_envs >= 1, ">= 1"),
+            "episode_length_s": (self.episode_length_s >= CONTROL_DT, f">= {CONTROL_DT} s"),
+            "init_joint_noise": (self.init_joint_noise >= 0, ">= 0"),
+            "max_joint_velocity": (self.max_joint_velocity > 0, "> 0"),
+            "pool_size": (self.pool_size >= 0, ">= 0 (0: no pool)"),
+            "pool_refresh": (self.pool_refresh >= 0, ">= 0"),
+        }
+        for name, (ok, bound) in bounds.items():
+            if not ok:  # also false for NaN
+                raise ValueError(f"env.{name}={getattr(self, name)} must be {bound}")
+
 
 @dataclass
 class EnvCfg(EnvOptions):
@@ -131,11 +145,12 @@ class EnvCfg(EnvOptions):
     randomization (top-level sections of the recipe's configuration).
 
     Attributes:
-        robots: Registered robot names or MJCF paths.
+        robots: Registered robot names, MJCF paths or :class:`~activeid.robots.RobotSpec` objects
+            (:func:`~activeid.robots.get_robot` with the options an MJCF file needs).
         randomization: Embodiment randomization ranges.
     """
 
-    robots: Sequence[str] = ("go2",)
+    robots: Sequence[str | RobotSpec] = ("go2",)
     randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
 
 
@@ -225,6 +240,7 @@ class LeggedEnv(EnvBase):
                 f"{torch.__version__}); use device='cpu' (backend='warp' also runs on warp's "
                 "CPU device)"
             )
+        cfg.check()
         robots = list(cfg.robots)
         if not robots:
             raise ValueError("env.robots must name at least one robot")
@@ -250,7 +266,7 @@ class LeggedEnv(EnvBase):
         self.blocks: list[_RobotBlock] = []
         start = 0
         for name, count in zip(robots, counts, strict=True):
-            model = load_robot_model(get_robot(name))
+            model = load_robot_model(name if isinstance(name, RobotSpec) else get_robot(name))
             sim = backend_cls(
                 model.mjmodel,
                 count,

@@ -174,6 +174,9 @@ def build_scene(robot: RobotSpec) -> mujoco.MjSpec:
         spec.delete(p)
     for eq in list(spec.equalities):
         spec.delete(eq)
+    # ... and the scenery (floors, walls, lights): the scene is the robot on the project's floor.
+    for item in [*spec.worldbody.geoms, *spec.worldbody.lights]:
+        spec.delete(item)
 
     feet = set(robot.foot_geoms)
     known = {g.name for g in spec.geoms}

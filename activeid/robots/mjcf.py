@@ -46,7 +46,8 @@ def spec_from_mjcf(
         if len(free) != 1:
             raise RobotModelError(
                 f"{path}: found {len(free)} free joints; a robot needs exactly one free-floating "
-                "trunk (pass trunk=BODY_NAME if the file holds several)"
+                f"trunk (if the file holds several, pass trunk=BODY_NAME; in the recipe: "
+                f"mjcf.{path.stem}.trunk=BODY_NAME)"
             )
         trunk = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, model.jnt_bodyid[free[0]])
     hinge = [j for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
@@ -74,7 +75,8 @@ def spec_from_mjcf(
         if limit is None:
             raise RobotModelError(
                 f"{path}: joint {name(j)!r} has no torque limit "
-                "(no actuatorfrcrange, forcerange or motor ctrlrange); pass max_torque=..."
+                "(no actuatorfrcrange, forcerange or motor ctrlrange); pass max_torque=... "
+                f"(in the recipe: mjcf.{path.stem}.max_torque=...)"
             )
         torque[name(j)] = limit
     qpos = model.key_qpos[0] if model.nkey else model.qpos0

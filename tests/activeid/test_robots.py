@@ -184,6 +184,41 @@ def test_mjcf_robot_valid_file_builds(tmp_path: Path) -> None:
     assert np.all(np.isfinite(d.qpos))
 
 
+def test_mjcf_robot_scenery_is_replaced_by_the_project_floor(tmp_path: Path) -> None:
+    """A robot file with its own scene (a floor plane named like the project's, a light) loads:
+    the file's world geoms and lights give way to the project's one floor and light."""
+    scene = '<geom name="floor" type="plane" size="5 5 0.1"/><light pos="0 0 4"/>'
+    path = _write(tmp_path, _mjcf().replace("<worldbody>", "<worldbody>" + scene))
+    m = load_robot_model(get_robot(str(path), foot_geoms=("left_foot", "right_foot"))).mjmodel
+    world = [g for g in range(m.ngeom) if m.geom_bodyid[g] == 0]
+    assert [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in world] == ["floor"]
+    assert m.nlight == 1
+
+
+def test_make_env_takes_one_robot_or_robot_specs(tmp_path: Path) -> None:
+    """make_env takes one robot as it is (a name, not its letters) and MJCF robots as the
+    RobotSpec of get_robot with their options; the recipe passes its mjcf.<name> options."""
+    from activeid.config import ConfigError, load_cfg
+    from activeid.factory import make_env
+    from activeid.training import make_env_from_cfg
+
+    assert make_env(robots="go2", num_envs=1).robot_names == ("go2",)
+    path = _write(tmp_path, _mjcf(), "biped.xml")
+    spec = get_robot(str(path), foot_geoms=("left_foot", "right_foot"))
+    env = make_env(robots=["go2", spec], num_envs=2)
+    assert env.robot_names == ("go2", "biped")
+    assert len(env.blocks[1].model.foot_geoms) == 2
+    config = Path(__file__).parents[2] / "recipes" / "configs" / "ppo_active_id.yaml"
+    items = [f"robots=[go2,{path}]", "env.num_envs=2", "loss.num_minibatches=2"]
+    cfg = load_cfg(config, [*items, "mjcf.biped.foot_geoms=[left_foot,right_foot]"])
+    assert len(make_env_from_cfg(cfg).blocks[1].model.foot_geoms) == 2
+    assert len(make_env_from_cfg(load_cfg(config, items)).blocks[1].model.foot_geoms) == 0
+    with pytest.raises(ConfigError, match="no MJCF file bipd.xml"):
+        load_cfg(config, [*items, "mjcf.bipd.kp=20"])
+    with pytest.raises(ConfigError, match="trunk"):
+        load_cfg(config, [*items, "mjcf.biped.trnk=torso"])
+
+
 def test_mjcf_robot_missing_file_raises(tmp_path: Path) -> None:
     """A path that does not exist gives RobotModelError saying the file was not found."""
     with pytest.raises(RobotModelError, match="not found"):

@@ -570,3 +570,38 @@ def test_each_network_is_clipped_by_its_own_gradient_norm():
     assert post_clip_norm("actor") <= bound * (1 + 1e-4)
     total = torch.stack([out[f"grad_norm_{n}"] for n in ("identifier", "actor", "critic")])
     assert out["grad_norm"].item() == pytest.approx(total.norm().item(), rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        ("loss.gamma=1.5", "loss.gamma=1.5 must be in (0, 1]"),
+        ("loss.lmbda=-2", "loss.lmbda=-2.0 must be in [0, 1]"),
+        ("loss.clip_epsilon=0", "loss.clip_epsilon=0.0 must be > 0"),
+        ("loss.entropy_coef=-5", "loss.entropy_coef=-5.0 must be >= 0"),
+        ("optim.max_grad_norm=-1", "optim.max_grad_norm=-1.0 must be > 0"),
+        ("collector.run_iterations=-3", "collector.run_iterations=-3 must be >= 0"),
+        ("env.episode_length_s=-1", "env.episode_length_s=-1.0 must be >= 0.02"),
+        ("env.pool_size=-1", "env.pool_size=-1 must be >= 0"),
+        ("loss.num_minibatches=9", "loss.num_minibatches=9 must not exceed env.num_envs=8"),
+        ("robots=[go2,t1,go2]", "robots names go2 more than once"),
+        ("robots=[GO2]", "did you mean go2?"),
+    ],
+)
+def test_values_out_of_range_are_config_errors(item: str, message: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        load_cfg(CONFIG, [item])
+    assert message in str(err.value)
+
+
+def test_robots_may_be_given_without_brackets() -> None:
+    assert list(load_cfg(CONFIG, ["robots=go2"]).robots) == ["go2"]
+    assert list(load_cfg(CONFIG, ["robots=go2,t1"]).robots) == ["go2", "t1"]
+
+
+def test_env_rejects_out_of_range_options() -> None:
+    """The env checks its options itself too (library use, without the recipe's config)."""
+    from activeid.factory import make_env
+
+    with pytest.raises(ValueError, match="env.episode_length_s=0.0 must be"):
+        make_env(num_envs=1, episode_length_s=0.0)

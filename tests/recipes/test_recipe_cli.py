@@ -1,0 +1,94 @@
+"""The recipe's command line, run in this process: help, one-line errors for bad input (with
+nothing written), a fresh folder per new run, and resuming with the checkpoint's configuration."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+from activeid.checkpoint import load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = [
+    "robots=[go2,t1]",
+    "env.num_envs=2",
+    "collector.rollout_steps=8",
+    "collector.total_frames=64",
+    "loss.ppo_epochs=1",
+    "loss.num_minibatches=2",
+    "policy.num_slots=8",
+    "policy.core_hidden=[16]",
+    "policy.decoder_hidden=8",
+    "identifier.num_slots=8",
+    "identifier.encoder_hidden=16",
+    "identifier.gru_hidden=16",
+    "identifier.decoder_hidden=16",
+    "logger.progress_bar=false",
+]
+
+
+@pytest.fixture(scope="module")
+def recipe() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("recipe", ROOT / "recipes" / "ppo_active_id.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_help_prints_the_usage(recipe: ModuleType, capsys: pytest.CaptureFixture) -> None:
+    assert recipe.main(["--help"]) == 0
+    assert "resume=" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        ("resume={tmp}/missing.pt", "checkpoint not found"),
+        ("resume={tmp}/notes.txt", "is not a checkpoint"),
+        ("robots=[{tmp}/broken.xml]", "robot error: could not load MJCF file"),
+        ("loss.gamma=1.5", "loss.gamma=1.5 must be in (0, 1]"),
+        ("env.episode_length_s=0", "env.episode_length_s=0.0 must be"),
+    ],
+)
+def test_bad_input_is_one_line_and_writes_nothing(
+    recipe: ModuleType,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture,
+    item: str,
+    message: str,
+) -> None:
+    (tmp_path / "notes.txt").write_text("not a checkpoint")
+    (tmp_path / "broken.xml").write_text("<mujoco><worldbody><body></worldbody></mujoco>")
+    runs = tmp_path / "runs"
+    code = recipe.main([*TINY, f"logger.log_dir={runs}", item.format(tmp=tmp_path)])
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1 and message in lines[0], lines
+    assert not runs.exists()
+
+
+def test_new_runs_take_fresh_folders_and_resume_takes_the_checkpoints_config(
+    recipe: ModuleType, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A second run of the same command writes beside the first instead of over it; resume=
+    alone continues a run with the settings it was started with (here not the YAML's); a
+    setting the checkpoint cannot take is named in a one-line error."""
+    args = [*TINY, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
+    args.append("collector.run_iterations=1")
+    assert recipe.main(args) == 0
+    assert recipe.main(args) == 0
+    first, second = tmp_path / "run" / "checkpoint.pt", tmp_path / "run_1" / "checkpoint.pt"
+    assert load_checkpoint(first)["iteration"] == load_checkpoint(second)["iteration"] == 1
+    # The logged learning rate is the one the update used: the configured one at first.
+    assert (tmp_path / "run" / "scalars" / "lr.csv").read_text().splitlines()[0].endswith(",0.0004")
+    capsys.readouterr()
+    assert recipe.main([f"resume={first}"]) == 0
+    assert "resumed from" in capsys.readouterr().out
+    assert load_checkpoint(first)["iteration"] == 2
+    assert len((tmp_path / "run" / "scalars" / "lr.csv").read_text().splitlines()) == 2
+    assert recipe.main([f"resume={first}", "env.num_envs=4"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "does not fit" in err and "env.num_envs (2 -> 4)" in err and "\n" not in err
+    assert load_checkpoint(first)["iteration"] == 2
