@@ -92,3 +92,26 @@ def test_new_runs_take_fresh_folders_and_resume_takes_the_checkpoints_config(
     err = capsys.readouterr().err.strip()
     assert "does not fit" in err and "env.num_envs (2 -> 4)" in err and "\n" not in err
     assert load_checkpoint(first)["iteration"] == 2
+
+
+def test_plot_run_draws_the_curves_and_writes_one_table(recipe: ModuleType, tmp_path: Path) -> None:
+    """recipes/plot_run.py on a run: a PNG and one CSV with a column per logged metric and a row
+    per iteration (the resumed run's rows after the first's)."""
+    import csv
+
+    spec = importlib.util.spec_from_file_location("plot", ROOT / "recipes" / "plot_run.py")
+    plot = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(plot)
+    run = tmp_path / "run"
+    args = [*TINY, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
+    assert recipe.main([*args, "collector.run_iterations=2"]) == 0
+    assert recipe.main([f"resume={run / 'checkpoint.pt'}", "collector.run_iterations=1"]) == 0
+    assert plot.main([str(run), f"out={tmp_path / 'plots'}"]) == 0
+    assert (tmp_path / "plots" / "training_curves.png").stat().st_size > 10_000
+    with (tmp_path / "plots" / "scalars.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["frames"]) for r in rows] == [16, 32, 48]
+    reward = [ln.split(",")[1] for ln in (run / "scalars" / "reward_id.csv").read_text().split()]
+    assert [r["reward_id"] for r in rows] == reward
+    assert rows[0]["go2/error_total_mass"] and rows[0]["t1/error_rotor_inertia"]
+    assert plot.main([str(tmp_path / "missing")]) == 2

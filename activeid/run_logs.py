@@ -1,0 +1,110 @@
+"""A training run's logged scalars, read back: one table and one figure.
+
+The recipe logs through TorchRL's ``CSVLogger``: ``<run>/scalars/<metric>.csv``, one headerless
+``frames,value`` row per iteration, per-robot metrics in ``<run>/scalars/<robot>/``. A resumed run
+appends to the same files. :func:`read_scalars` reads them all, :func:`write_table` writes them as
+one wide CSV with a header (a column per metric, a row per logged frame count) and
+:func:`plot_run` draws the curves a person looks at first.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+#: Panels of :func:`plot_run`: title -> metrics drawn in it (per-robot ones as ``<robot>/<name>``).
+DEFAULT_PANELS: dict[str, tuple[str, ...]] = {
+    "identification reward r_id": ("reward_id",),
+    "identification MSE (normalized)": ("mse_joint", "mse_general"),
+    "PPO losses": ("loss_objective", "loss_critic"),
+    "env steps per second": ("steps_per_s",),
+}
+#: Per-robot errors (physical units) drawn one panel each, a line per robot.
+ROBOT_PANELS: tuple[str, ...] = (
+    "error_total_mass",
+    "error_rotor_inertia",
+    "error_range",
+    "error_nominal_position",
+)
+
+
+def read_scalars(run_dir: str | Path) -> dict[str, tuple[list[float], list[float]]]:
+    """Every logged metric of the run in ``run_dir``: name (``"reward_id"``,
+    ``"go2/error_total_mass"``) -> (frames, values), in logged order.
+
+    Raises:
+        FileNotFoundError: When ``run_dir`` has no ``scalars`` folder (no CSV-logged run).
+    """
+    root = Path(run_dir) / "scalars"
+    if not root.is_dir():
+        raise FileNotFoundError(f"{run_dir} holds no logged scalars ({root} is missing)")
+    out = {}
+    for path in sorted(root.rglob("*.csv")):
+        frames, values = [], []
+        with path.open(newline="") as f:
+            for row in csv.reader(f):
+                if len(row) == 2:
+                    frames.append(float(row[0]))
+                    values.append(float(row[1]))
+        out[path.relative_to(root).with_suffix("").as_posix()] = (frames, values)
+    return out
+
+
+def write_table(scalars: dict[str, tuple[list[float], list[float]]], path: str | Path) -> Path:
+    """Write ``scalars`` as one CSV: a ``frames`` column, then a column per metric (empty where a
+    metric has no value at that frame count). Returns the path."""
+    names = sorted(n for n in scalars if n != "frames")  # the recipe logs frames as a metric too
+    rows: dict[float, dict[str, float]] = {}
+    for name in names:
+        for frame, value in zip(*scalars[name], strict=True):
+            rows.setdefault(frame, {})[name] = value
+    path = Path(path)
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["frames", *names])
+        for frame in sorted(rows):
+            writer.writerow([int(frame), *(rows[frame].get(n, "") for n in names)])
+    return path
+
+
+def plot_run(
+    scalars: dict[str, tuple[list[float], list[float]]],
+    path: str | Path,
+    panels: dict[str, tuple[str, ...]] | None = None,
+) -> Path:
+    """Draw ``panels`` (title -> metrics; default :data:`DEFAULT_PANELS` plus a panel per
+    :data:`ROBOT_PANELS` metric with a line per robot) against env steps into a PNG at ``path``.
+    Metrics the run did not log are left out. Returns the path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if panels is None:
+        robots = sorted({n.split("/", 1)[0] for n in scalars if "/" in n})
+        panels = dict(DEFAULT_PANELS)
+        for metric in ROBOT_PANELS:
+            panels[f"{metric} (physical units)"] = tuple(f"{r}/{metric}" for r in robots)
+    panels = {t: [m for m in ms if m in scalars] for t, ms in panels.items()}
+    panels = {t: ms for t, ms in panels.items() if ms}
+    if not panels:
+        raise ValueError("none of the metrics to plot were logged by this run")
+    cols = min(4, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 3.2 * rows), squeeze=False)
+    for ax, (title, metrics) in zip(axes.flat, panels.items(), strict=False):
+        for metric in metrics:
+            ax.plot(*scalars[metric], label=metric)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("env steps")
+        if all(m.split("/")[-1].startswith("error_") for m in metrics):
+            ax.set_yscale("log")
+        if len(metrics) > 1:
+            ax.legend(fontsize=7)
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.axis("off")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
