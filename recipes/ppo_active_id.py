@@ -134,6 +134,15 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
     last = trainer.total_iterations
     if cfg.collector.run_iterations > 0:
         last = min(last, trainer.iteration + cfg.collector.run_iterations)
+    if main_rank:
+        per = trainer.frames_per_iteration
+        total = trainer.total_iterations * per
+        exact = total == cfg.collector.total_frames
+        rounded = "" if exact else f" (collector.total_frames={cfg.collector.total_frames} rounded)"
+        print(
+            f"{trainer.total_iterations} iterations of {per} env steps = {total}{rounded}; "
+            f"this run: iterations {trainer.iteration + 1} to {last}; writing to {run_dir}"
+        )
     first_metrics = None
     bar = tqdm(
         total=last * trainer.frames_per_iteration,
