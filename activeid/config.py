@@ -287,7 +287,7 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"robots names {', '.join(twice)} more than once")
     try:
         EnvOptions(**{f.name: cfg.env[f.name] for f in fields(EnvOptions)}).check()
-    except ValueError as err:
+    except (TypeError, ValueError) as err:
         raise ConfigError(str(err)) from err
     ranges = {
         "loss.gamma": (0 < cfg.loss.gamma <= 1, "in (0, 1]"),

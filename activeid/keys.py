@@ -13,6 +13,11 @@ Symbols used in the shapes:
 * ``Dg``: general description width (:data:`activeid.descriptions.GENERAL_DESCRIPTION_DIM`).
 * ``Sj``: joint state width (:data:`JOINT_STATE_DIM`).
 * ``So``: general proprioception width (:data:`GENERAL_STATE_DIM`).
+
+The entries that only change when an episode starts and are the same at every step of it
+(:data:`JOINT_MASK`, the nominal descriptions, :data:`ROBOT_ID`: ``LeggedEnv.constant_keys``)
+are handed out as the env's own buffers, not copies, so that a rollout can store them once.
+Treat them as read-only: writing into them in place changes the env (clone before editing).
 """
 
 from __future__ import annotations

@@ -363,18 +363,6 @@ class HiddenStatePrimer(TensorDictPrimer):
     ) -> TensorDictBase:
         return tensordict_reset
 
-    def initial_hidden(self, *batch: int, device: torch.device | str | None = None) -> torch.Tensor:
-        """Zero GRU state of shape ``(*batch, L, H)``.
-
-        Args:
-            *batch: Batch dimensions.
-            device: Device of the tensor.
-
-        Returns:
-            The zero state.
-        """
-        return torch.zeros(*batch, self.num_layers, self.hidden_size, device=device)
-
 
 def predictions_to_physical(
     pred_joint: torch.Tensor,

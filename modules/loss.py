@@ -196,8 +196,17 @@ class IdentificationLoss(LossModule):
         Returns:
             A TensorDict with batch size ``[]``: ``loss_identification`` (differentiable), the
             detached ``mse_joint``, ``mse_general`` and ``error_<field>`` entries.
+
+        Raises:
+            ValueError: With an identifier, for a batch of fewer than two dimensions (a
+                flattened batch would be replayed as one sequence across env rows).
         """
         k = self.tensor_keys
+        if self.identifier_network is not None and tensordict.batch_dims < 2:
+            raise ValueError(
+                "IdentificationLoss replays the identifier over time: it needs (N, T) sequences "
+                f"(whole env rows, time last), got batch size {tuple(tensordict.batch_size)}"
+            )
         if self.identifier_network is not None:
             # A shallow copy: the identifier's outputs must not land in the caller's batch.
             data = self.identifier_network(tensordict.copy())

@@ -67,8 +67,9 @@ class IdentificationReward(TensorDictModuleBase):
     Args:
         identifier: The identification network with a ``keys`` attribute
             (:class:`~activeid.modules.IdentificationNet`); it is used, not owned (not registered as
-            a submodule, so it is not in this module's ``state_dict``). ``None``: read the
-            predictions from the rollout.
+            a submodule, so it is not in this module's ``state_dict``); its predictions are
+            written under ``("next", <its prediction key>)`` (the ``pred_*`` keys default to
+            those). ``None``: read the predictions from the rollout.
         temperature: ``tau`` (> 0).
         mode: ``"separate"`` (only ``reward_id``), ``"add"`` (``reward += coef * r_id``) or
             ``"replace"`` (``reward = coef * r_id``).
@@ -130,6 +131,12 @@ class IdentificationReward(TensorDictModuleBase):
         self.coef = coef
         self.max_batch = max_batch
         self._tensor_keys = self._AcceptedKeys()
+        id_keys = getattr(identifier, "keys", None)
+        if id_keys is not None:  # where the identifier writes, as IdentificationLoss reads
+            self.set_keys(
+                pred_joint=unravel_key(("next", id_keys.pred_joint)),
+                pred_general=unravel_key(("next", id_keys.pred_general)),
+            )
 
     @property
     def identifier(self) -> TensorDictModuleBase | None:

@@ -22,12 +22,13 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import numbers
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, unravel_key
 from tensordict.utils import NestedKey
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
@@ -82,6 +83,10 @@ class EnvOptions:
             rows). The data equal those of TorchRL's resets but, on CUDA, for the
             device generator's draws: pool resets then draw at every step, not only at steps
             where an env is done. Pays on CUDA with a pool; on the CPU it only adds copies.
+            Transforms that rewrite observations (``ObservationNorm``, ``CatTensors``, ...):
+            wrap the env in :class:`~activeid.envs.LeggedTransformedEnv`, which transforms the
+            terminal observation too; in a plain ``TransformedEnv`` the done rows of the entries
+            they rewrite hold the env's untransformed terminal observation.
         deterministic_physics: MuJoCo-Warp: ask for run-to-run bitwise repeatable stepping
             (mujoco_warp's ``opt.deterministic``, every ``DeterminismType`` bit; slower). On CUDA
             the contact order and floating-point atomics vary between runs, so trajectories with
@@ -125,7 +130,14 @@ class EnvOptions:
     compile_backend: str = "inductor"
 
     def check(self) -> None:
-        """Raise ``ValueError`` naming the first option outside its range (``env.<name>``)."""
+        """Raise ``TypeError`` for an option of the wrong type and ``ValueError`` naming the
+        first option outside its range (``env.<name>``)."""
+        kinds = {"float": numbers.Real, "int": numbers.Integral, "bool": bool, "str": str}
+        for f in fields(EnvOptions):
+            value, kind = getattr(self, f.name), kinds.get(str(f.type))
+            wrong_bool = isinstance(value, bool) and kind is not bool
+            if kind is not None and (not isinstance(value, kind) or wrong_bool):
+                raise TypeError(f"env.{f.name}={value!r} must be of type {f.type}")
         bounds = {
             "num_envs": (self.num_envs >= 1, ">= 1"),
             "episode_length_s": (self.episode_length_s >= CONTROL_DT, f">= {CONTROL_DT} s"),
@@ -313,6 +325,10 @@ class LeggedEnv(EnvBase):
         self._terminal: TensorDictBase | None = None
         #: That step's ``"next"``, until :meth:`_reset_on_native_autoreset` has completed it.
         self._pending_next: TensorDictBase | None = None
+        self._pending_terminal: TensorDictBase | None = None
+        #: The step's own tensors of the terminal's entries (:meth:`_post_step_mdp_hooks`).
+        self._step_out: dict[NestedKey, torch.Tensor] | None = None
+        self._constant_key_set = frozenset(map(unravel_key, self.constant_keys))
         #: The env's own output entries (the rest of a step's "next" belongs to transforms).
         self._own_keys = frozenset(
             (*self.observation_spec.keys(True, True), *self.reward_keys, *self.done_keys)
@@ -745,15 +761,23 @@ class LeggedEnv(EnvBase):
         return tuple(full.split([7, 6, j, j, j], dim=-1))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(keys.ACTION).to(self.device, torch.float32)
+        action = tensordict.get(keys.ACTION, None)
+        if action is None:
+            raise KeyError(
+                f"the step's input has no {keys.ACTION!r} entry ((N, J) actions in [-1, 1]); "
+                f"it holds {sorted(map(str, tensordict.keys()))}"
+            )
+        action = action.to(self.device, torch.float32)
         if not self.cfg.graph_step:
             out, self._terminal = self._advance(action)
-            return out
-        if self._step_graph is None:
-            self._step_graph = self._make_step_graph()
-        draws = [t for b in self.blocks for t in self._pool_draw(b)]
-        out, self._terminal = self._step_graph(action, *draws)
-        out.update(self._constant_buffers())
+        else:
+            if self._step_graph is None:
+                self._step_graph = self._make_step_graph()
+            draws = [t for b in self.blocks for t in self._pool_draw(b)]
+            out, self._terminal = self._step_graph(action, *draws)
+            out.update(self._constant_buffers())
+        if self._terminal is not None:  # to tell the entries a transform replaces
+            self._step_out = {k: out.get(k) for k in self._terminal.keys(True, True)}
         return out
 
     def _make_step_graph(self) -> Callable[..., tuple[TensorDictBase, TensorDictBase]]:
@@ -972,12 +996,26 @@ class LeggedEnv(EnvBase):
     ) -> tuple[TensorDictBase, TensorDictBase]:
         """With ``auto_reset``: put the step's terminal observation back into its ``"next"``,
         where the done rows hold the reset observation (stepped directly) or TorchRL's NaN-fill
-        (inside a ``TransformedEnv``)."""
+        (inside a ``TransformedEnv``).
+
+        An entry a transform has rewritten (e.g. normalized in place) gets the terminal in its
+        done rows only, untransformed: :class:`~activeid.envs.LeggedTransformedEnv` then runs
+        the transforms on it (:meth:`LeggedTransformedEnv._reset_on_native_autoreset`)."""
         if self.cfg.auto_reset:
             nxt = tensordict.get("next")
-            if self._terminal is not None:
-                nxt.update(self._terminal)
-                self._terminal, self._pending_next = None, nxt
+            terminal, self._terminal = self._terminal, None
+            if terminal is not None:
+                done = nxt.get(keys.DONE)
+                for key, value in terminal.items(True, True):
+                    if key in self._constant_key_set:  # the buffers, set below
+                        continue
+                    current = nxt.get(key)
+                    if current is not self._step_out.get(key):
+                        rows = done.reshape(done.shape[0], *[1] * (value.dim() - 1))
+                        value = torch.where(rows, value, current)
+                    nxt.set(key, value)
+                self._pending_next, self._pending_terminal = nxt, terminal
+            self._step_out = None
             nxt.update(self._constant_buffers())  # a TransformedEnv's fill made copies
         return tensordict, tensordict_
 
@@ -990,7 +1028,7 @@ class LeggedEnv(EnvBase):
         and boolean ones stay zero in done rows: ``is_init`` is false there, as it should be); the
         root's constant entries become the env buffers again (TorchRL hands out clones), so that
         consumers may keep storing them once."""
-        nxt, self._pending_next = self._pending_next, None
+        nxt, self._pending_next, self._pending_terminal = self._pending_next, None, None
         if nxt is not None:
             for key in nxt.keys(True, True):
                 if key in self._own_keys:

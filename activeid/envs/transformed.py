@@ -8,7 +8,7 @@ import functools
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Compose, Transform, TransformedEnv
 
 
 class LeggedTransformedEnv(TransformedEnv):
@@ -21,10 +21,18 @@ class LeggedTransformedEnv(TransformedEnv):
     root needs), and the env puts its terminal observation back into ``"next"``
     (:meth:`LeggedEnv._post_step_mdp_hooks`), as it does when stepped directly. So here only the
     transforms' entries (e.g. a recurrent state) go through TorchRL's fill; the data are the same.
-    For transforms that leave the env's own entries as they are (the trainer's: ``InitTracker``
-    and the identifier's recurrent-state primer); one that rewrote them (e.g. a normalization)
-    would meet the env's untransformed terminal observation in ``"next"`` either way.
+
+    Transforms that rewrite observations (``ObservationNorm``, ``CatTensors``, ...) saw the reset
+    observation in the done rows of ``"next"``; their observation work (``Transform._call``, for
+    transforms whose step is their ``_call``, which TorchRL keeps free of state from earlier
+    steps; stateful ones such as ``RewardSum`` are left out) is run once more on the terminal
+    observation and its results written into those rows (:meth:`_transform_terminal`), so the
+    data equal those of TorchRL's resets there too. (A plain ``TransformedEnv`` leaves the env's
+    untransformed terminal observation in those rows.) Chains that rewrite nothing, such as the
+    trainer's (``InitTracker`` and the identifier's recurrent-state primer), skip that pass.
     """
+
+    _rewrites: tuple[tuple[int, ...], bool] | None = None  # (transform ids, rewrites anything)
 
     @functools.cached_property
     def _env_entries(self) -> frozenset[NestedKey]:
@@ -42,3 +50,45 @@ class LeggedTransformedEnv(TransformedEnv):
         if filled:
             nxt.update(view.get("next").select(*filled))
         return filled
+
+    def _reset_on_native_autoreset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        base = self.base_env
+        nxt, terminal = base._pending_next, base._pending_terminal
+        out = super()._reset_on_native_autoreset(tensordict, tensordict_reset)
+        if nxt is not None and terminal is not None:
+            self._transform_terminal(nxt, terminal)
+        return out
+
+    def _transform_terminal(self, nxt: TensorDictBase, terminal: TensorDictBase) -> None:
+        """Write the transforms' ``_call`` of the terminal observation ``terminal`` (the env's
+        entries, all rows) into the done rows of the step's ``"next"`` (``nxt``), entry by entry
+        for the entries the transforms write."""
+        # Transforms whose step is their _call (the base Transform._step); the others (StepCounter,
+        # RewardSum, primers, ...) do their step work from state and are left out.
+        chain = [t for t in _flat(self.transform) if type(t)._step is Transform._step]
+        ids = tuple(map(id, chain))
+        if self._rewrites is not None and self._rewrites[0] == ids and not self._rewrites[1]:
+            return
+        view = nxt.clone(recurse=False).update(terminal)
+        before = dict(view.items(True, True))
+        for t in chain:
+            view = t._call(view)
+        done = nxt.get(self.done_keys[0])
+        written = False
+        for key, value in view.items(True, True):
+            current = nxt.get(key, None)
+            if value is before.get(key) or current is None or current.shape != value.shape:
+                continue
+            written = True
+            rows = done.reshape(done.shape[0], *[1] * (value.dim() - 1))
+            nxt.set(key, torch.where(rows, value, current))
+        self._rewrites = (ids, written)
+
+
+def _flat(transform: Transform) -> list[Transform]:
+    """The transforms of a (possibly nested) ``Compose``, in order."""
+    if isinstance(transform, Compose):
+        return [t for inner in transform for t in _flat(inner)]
+    return [transform]

@@ -13,7 +13,15 @@ import math
 import pytest
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, TransformedEnv
+from torchrl.envs import (
+    CatTensors,
+    Compose,
+    InitTracker,
+    ObservationNorm,
+    RewardSum,
+    StepCounter,
+    TransformedEnv,
+)
 from torchrl.envs.utils import check_env_specs
 
 from activeid import keys
@@ -407,6 +415,50 @@ def test_env_auto_reset_gives_the_data_of_torchrl_resets(wrapper: type | None) -
             assert auto["next", "episode_reward"][0, 2].item() == 3.0  # a transform's, at a reset
 
 
+def _rewriting_transforms() -> Compose:
+    """Transforms that rewrite the env's observations: in place, into a new key, and both."""
+    gs = (keys.OBS, "general_state")
+    return Compose(
+        InitTracker(),
+        RewardSum(),
+        ObservationNorm(loc=0.5, scale=3.0, in_keys=[gs], out_keys=["gs_norm"]),
+        ObservationNorm(loc=0.0, scale=100.0, in_keys=[gs]),
+        CatTensors([gs, "gs_norm"], "gs_cat", del_keys=False),
+    )
+
+
+def test_env_auto_reset_with_observation_transforms() -> None:
+    """Transforms that rewrite observations under the env's auto-reset: LeggedTransformedEnv
+    gives TorchRL's resets' data bit for bit (the terminal observation transformed in done
+    rows); a plain TransformedEnv the same but in the done rows of the rewritten entries, which
+    hold the env's untransformed terminal observation (the rows of the envs not done are right)."""
+    runs = {}
+    for name, wrapper, auto_reset in (
+        ("plain", TransformedEnv, False),
+        ("legged", LeggedTransformedEnv, True),
+        ("transformed", TransformedEnv, True),
+    ):
+        base = _make(4, episode_length_s=0.1, alive_reward=1.0, auto_reset=auto_reset)
+        env = wrapper(base, _rewriting_transforms())
+        td = env.reset()
+        base.step_count[0] = 2  # env 0 ends alone: partial resets
+        steps = []
+        for a in _actions(base, 8):
+            step, td = env.step_and_maybe_reset(td.set(keys.ACTION, a))
+            steps.append(step.exclude(keys.ACTION))
+        runs[name] = torch.stack(steps, 1)
+    plain, legged, transformed = runs["plain"], runs["legged"], runs["transformed"]
+    done = plain["next", keys.DONE].squeeze(-1)
+    assert done[0, 2] and not done[1:, 2].any() and done[1:, 4].all()
+    assert set(plain.keys(True, True)) == set(legged.keys(True, True))
+    for key in plain.keys(True, True):
+        assert torch.equal(plain.get(key), legged.get(key)), key
+    rewritten = [("next", keys.OBS, "general_state"), ("next", "gs_norm"), ("next", "gs_cat")]
+    for key in rewritten:
+        assert torch.equal(plain.get(key)[~done], transformed.get(key)[~done]), key
+        assert not torch.equal(plain.get(key)[done], transformed.get(key)[done]), key
+
+
 def _staggered_pool_run(
     env: LeggedEnv, steps: int, wrapped: bool = False
 ) -> tuple[TensorDictBase, TensorDictBase]:
@@ -593,3 +645,13 @@ def test_make_env_unknown_robot_raises_key_error() -> None:
     """An unknown robot name raises KeyError listing the known robots."""
     with pytest.raises(KeyError, match="go2"):
         make_env(robots=("no_such_robot",), num_envs=2)
+
+
+def test_env_options_of_the_wrong_type_and_a_missing_action_are_clear_errors() -> None:
+    with pytest.raises(TypeError, match="env.alive_reward='1' must be of type float"):
+        make_env(num_envs=1, alive_reward="1")
+    with pytest.raises(TypeError, match="env.num_envs=2.0"):
+        make_env(num_envs=2.0)
+    env = make_env(num_envs=1, alive_reward=1)  # an int is a float
+    with pytest.raises(KeyError, match="no 'action' entry"):
+        env.step(env.reset())

@@ -110,6 +110,10 @@ def test_loss_replays_rollout_predictions(env_factory, sizes):
         torch.testing.assert_close(replay[key], stored[key], rtol=1e-5, atol=1e-6)
     # The caller's batch is left as it was.
     assert "_identifier_core" not in rollout.keys()
+    # A flattened batch would be one sequence across env rows: refused.
+    with pytest.raises(ValueError, match=r"needs \(N, T\) sequences"):
+        IdentificationLoss(identifier)(rollout.reshape(-1))
+    IdentificationLoss(None)(rollout.reshape(-1))  # stored predictions: any batch shape
 
 
 def test_loss_gradients_reach_identifier_only(env_factory, sizes):

@@ -11,6 +11,7 @@ from tensordict.nn import TensorDictSequential
 
 from activeid import keys as K
 from activeid.modules import (
+    IdentificationLoss,
     IdentificationReward,
     identification_reward,
     make_identifier,
@@ -133,3 +134,24 @@ def test_reward_in_chunks_equals_one_call(env_factory, sizes):
     chunked = IdentificationReward(identifier, max_batch=8)(rollout.clone())  # 2 rows per call
     for key in (("next", *K.PRED_JOINT), ("next", K.ID_REWARD)):
         torch.testing.assert_close(chunked[key], whole[key], rtol=1e-6, atol=1e-7)
+
+
+def test_reward_writes_the_estimates_under_the_identifiers_keys(env_factory, sizes):
+    """An identifier with its own prediction keys: r_id writes its estimates under ("next",
+    those keys), where IdentificationLoss reads them too, and scores them as with the defaults."""
+    torch.manual_seed(0)
+    own = {"pred_joint": ("est", "joint"), "pred_general": ("est", "general")}
+    plain = make_identifier(**sizes["identifier"])
+    renamed = make_identifier(**sizes["identifier"], keys=own)
+    renamed.load_state_dict(plain.state_dict())
+    env = env_factory(plain.make_tensordict_primer(), episode_len=3)
+    policy = TensorDictSequential(plain, make_urma_actor(**sizes["actor"]))
+    with torch.no_grad():
+        rollout = env.rollout(4, policy, break_when_any_done=False)
+    reward = IdentificationReward(renamed)
+    assert reward.tensor_keys.pred_joint == ("next", "est", "joint")
+    assert IdentificationLoss(renamed).tensor_keys.pred_joint == ("est", "joint")
+    a, b = IdentificationReward(plain)(rollout.clone()), reward(rollout.clone())
+    assert ("next", *K.PRED_JOINT) not in b.keys(True)
+    torch.testing.assert_close(b["next", "est", "joint"], a["next", *K.PRED_JOINT])
+    torch.testing.assert_close(b["next", K.ID_REWARD], a["next", K.ID_REWARD])
