@@ -284,7 +284,7 @@ def validate(cfg: DictConfig) -> None:
             )
     if len(set(cfg.robots)) != len(cfg.robots):
         twice = sorted({r for r in cfg.robots if list(cfg.robots).count(r) > 1})
-        raise ConfigError(f"robots names {', '.join(twice)} more than once")
+        raise ConfigError(f"robots lists {', '.join(twice)} more than once")
     try:
         EnvOptions(**{f.name: cfg.env[f.name] for f in fields(EnvOptions)}).check()
     except (TypeError, ValueError) as err:

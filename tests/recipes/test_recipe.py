@@ -584,7 +584,7 @@ def test_each_network_is_clipped_by_its_own_gradient_norm():
         ("env.episode_length_s=-1", "env.episode_length_s=-1.0 must be >= 0.02"),
         ("env.pool_size=-1", "env.pool_size=-1 must be >= 0"),
         ("loss.num_minibatches=9", "loss.num_minibatches=9 must not exceed env.num_envs=8"),
-        ("robots=[go2,t1,go2]", "robots names go2 more than once"),
+        ("robots=[go2,t1,go2]", "robots lists go2 more than once"),
         ("robots=[GO2]", "did you mean go2?"),
     ],
 )
