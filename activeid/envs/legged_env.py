@@ -388,12 +388,16 @@ class LeggedEnv(EnvBase):
         n, j, dev = self.num_envs, self.max_joints, self.device
         dj, dg = JOINT_DESCRIPTION_DIM, GENERAL_DESCRIPTION_DIM
         u = lambda *shape: Unbounded(shape=(n, *shape), dtype=torch.float32, device=dev)  # noqa: E731
+
+        def clipped(*shape: int) -> Bounded:  # the observation terms are clipped to +-10
+            return Bounded(-10.0, 10.0, shape=(n, *shape), dtype=torch.float32, device=dev)
+
         self.observation_spec = Composite(
             {
                 keys.OBS: Composite(
                     {
-                        "joint_state": u(j, keys.JOINT_STATE_DIM),
-                        "general_state": u(keys.GENERAL_STATE_DIM),
+                        "joint_state": clipped(j, keys.JOINT_STATE_DIM),
+                        "general_state": clipped(keys.GENERAL_STATE_DIM),
                         "joint_mask": Binary(n=j, shape=(n, j), dtype=torch.bool, device=dev),
                         "joint_description": u(j, dj),
                         "general_description": u(dg),

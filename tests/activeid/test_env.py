@@ -655,3 +655,13 @@ def test_env_options_of_the_wrong_type_and_a_missing_action_are_clear_errors() -
     env = make_env(num_envs=1, alive_reward=1)  # an int is a float
     with pytest.raises(KeyError, match="no 'action' entry"):
         env.step(env.reset())
+
+
+def test_env_observation_terms_are_bounded_by_their_clip() -> None:
+    """The observation terms' specs say what the env guarantees: values clipped to [-10, 10]."""
+    env = make_env(num_envs=2, episode_length_s=0.1)
+    r = env.rollout(6, break_when_any_done=False)
+    for key in (keys.JOINT_STATE, keys.GENERAL_STATE):
+        spec = env.observation_spec[key]
+        assert spec.space.low.min().item() == -10.0 and spec.space.high.max().item() == 10.0
+        assert spec.is_in(r["next", *key][:, -1]) and r["next", *key].abs().max() <= 10.0
