@@ -10,6 +10,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs import Compose, Transform, TransformedEnv
 
+from activeid import keys
+
 
 class LeggedTransformedEnv(TransformedEnv):
     """A ``TransformedEnv`` whose base is a :class:`~activeid.envs.LeggedEnv` (same arguments).
@@ -29,7 +31,10 @@ class LeggedTransformedEnv(TransformedEnv):
     observation and its results written into those rows (:meth:`_transform_terminal`), so the
     data equal those of TorchRL's resets there too. (A plain ``TransformedEnv`` leaves the env's
     untransformed terminal observation in those rows.) Chains that rewrite nothing, such as the
-    trainer's (``InitTracker`` and the identifier's recurrent-state primer), skip that pass.
+    trainer's (``InitTracker`` and the identifier's recurrent-state primer), skip that pass. One
+    difference remains: a transform that reads the constant entries (joint mask, descriptions,
+    robot id: the env's buffers, already the next episode's in done rows) sees the next
+    episode's there.
     """
 
     _rewrites: tuple[tuple[int, ...], bool] | None = None  # (transform ids, rewrites anything)
@@ -75,7 +80,7 @@ class LeggedTransformedEnv(TransformedEnv):
         before = dict(view.items(True, True))
         for t in chain:
             view = t._call(view)
-        done = nxt.get(self.done_keys[0])
+        done = nxt.get(keys.DONE)
         written = False
         for key, value in view.items(True, True):
             current = nxt.get(key, None)
