@@ -379,6 +379,8 @@ def saved_cfg(saved: dict[str, Any], argv: list[str] | None = None) -> DictConfi
         for key, value in data.items():
             if key not in node:
                 print(f"note: checkpoint config key {prefix}{key} is no longer used; ignored")
+            elif isinstance(value, dict) and OmegaConf.get_type(node[key]) is dict:
+                out[key] = value  # a mapping of free keys (mjcf.<name>): the merge checks them
             elif isinstance(value, dict) and OmegaConf.is_dict(node[key]):
                 out[key] = known(node[key], value, f"{prefix}{key}.")
             else:

@@ -43,11 +43,12 @@ def main(argv: list[str]) -> int:
     state = None
     try:
         resume = dict(a.split("=", 1) for a in argv if "=" in a).get("resume", "")
+        if not resume:
+            cfg = load_cfg(CONFIG, argv)
+            resume = cfg.resume  # set in the YAML
         if resume:
             state = _load_resumable(resume)
-            cfg = saved_cfg(state["config"], argv)
-        else:
-            cfg = load_cfg(CONFIG, argv)
+            cfg = saved_cfg(state["config"], [*argv, f"resume={resume}"])
         distributed.init(cfg.device)  # joins torchrun's process group when WORLD_SIZE > 1
         if state is None and distributed.is_main():
             cfg = _in_a_fresh_folder(cfg)

@@ -1006,6 +1006,8 @@ class LeggedEnv(EnvBase):
         done rows only, untransformed: :class:`~activeid.envs.LeggedTransformedEnv` then runs
         the transforms on it (:meth:`LeggedTransformedEnv._reset_on_native_autoreset`)."""
         if self.cfg.auto_reset:
+            # A rollout that stops at the first done step never completes its "next".
+            self._pending_next = self._pending_terminal = None
             nxt = tensordict.get("next")
             terminal, self._terminal = self._terminal, None
             if terminal is not None:
@@ -1013,8 +1015,10 @@ class LeggedEnv(EnvBase):
                 for key, value in terminal.items(True, True):
                     if key in self._constant_key_set:  # the buffers, set below
                         continue
-                    current = nxt.get(key)
+                    current = nxt.get(key, None)
                     if current is not self._step_out.get(key):
+                        if current is None or current.shape != value.shape:
+                            continue  # removed or reshaped by a transform: not the env's any more
                         rows = done.reshape(done.shape[0], *[1] * (value.dim() - 1))
                         value = torch.where(rows, value, current)
                     nxt.set(key, value)

@@ -6,11 +6,46 @@ from __future__ import annotations
 import functools
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, unravel_key
 from tensordict.utils import NestedKey
 from torchrl.envs import Compose, Transform, TransformedEnv
+from torchrl.envs.transforms import (
+    CatTensors,
+    ClipTransform,
+    DoubleToFloat,
+    DTypeCastTransform,
+    ExcludeTransform,
+    FlattenObservation,
+    ObservationNorm,
+    PermuteTransform,
+    RenameTransform,
+    SelectTransform,
+    SignTransform,
+    SqueezeTransform,
+    UnaryTransform,
+    UnsqueezeTransform,
+)
 
 from activeid import keys
+
+#: TorchRL transforms whose ``_call`` holds no state between calls (in the form they step with),
+#: so that running it once more on the terminal observation is exact.
+STATELESS_TRANSFORMS: tuple[type[Transform], ...] = (
+    CatTensors,
+    ClipTransform,
+    DoubleToFloat,
+    DTypeCastTransform,
+    ExcludeTransform,
+    FlattenObservation,
+    ObservationNorm,
+    PermuteTransform,
+    RenameTransform,
+    SelectTransform,
+    SignTransform,
+    SqueezeTransform,
+    UnaryTransform,
+    UnsqueezeTransform,
+)
 
 
 class LeggedTransformedEnv(TransformedEnv):
@@ -68,28 +103,44 @@ class LeggedTransformedEnv(TransformedEnv):
 
     def _transform_terminal(self, nxt: TensorDictBase, terminal: TensorDictBase) -> None:
         """Write the transforms' ``_call`` of the terminal observation ``terminal`` (the env's
-        entries, all rows) into the done rows of the step's ``"next"`` (``nxt``), entry by entry
-        for the entries the transforms write."""
-        # Transforms whose step is their _call (the base Transform._step); the others (StepCounter,
-        # RewardSum, primers, ...) do their step work from state and are left out.
-        chain = [t for t in _flat(self.transform) if type(t)._step is Transform._step]
+        entries, all rows) into the done rows of the step's ``"next"`` (``nxt``): in order, each
+        transform of :data:`STATELESS_TRANSFORMS` that reads an entry the terminal holds or an
+        earlier one derived (the others' outputs, and what depends on them, keep their done
+        rows), then the derived entries, entry by entry."""
+        chain = _flat(self.transform)
         ids = tuple(map(id, chain))
         if self._rewrites is not None and self._rewrites[0] == ids and not self._rewrites[1]:
             return
         view = nxt.clone(recurse=False).update(terminal)
-        before = dict(view.items(True, True))
+        derived = {unravel_key(k) for k in terminal.keys(True, True)}
+        unknown: set[NestedKey] = set()
         for t in chain:
-            view = t._call(view)
+            reads = {unravel_key(k) for k in t.in_keys}
+            if not reads & (derived | unknown):
+                continue
+            outs = {unravel_key(k) for k in (t.out_keys or t.in_keys)}
+            if isinstance(t, STATELESS_TRANSFORMS) and not reads & unknown:
+                view = t._call(view)
+                derived |= outs
+            else:  # a stateful transform (or one reading what it made) is not run twice
+                unknown |= outs
+                derived -= outs
+        derived -= {unravel_key(k) for k in terminal.keys(True, True)} - _outputs(chain)
         done = nxt.get(keys.DONE)
         written = False
-        for key, value in view.items(True, True):
-            current = nxt.get(key, None)
-            if value is before.get(key) or current is None or current.shape != value.shape:
+        for key in derived:
+            value, current = view.get(key, None), nxt.get(key, None)
+            if value is None or current is None or current.shape != value.shape:
                 continue
             written = True
             rows = done.reshape(done.shape[0], *[1] * (value.dim() - 1))
             nxt.set(key, torch.where(rows, value, current))
         self._rewrites = (ids, written)
+
+
+def _outputs(chain: list[Transform]) -> set[NestedKey]:
+    """Every entry some transform of ``chain`` writes."""
+    return {unravel_key(k) for t in chain for k in (t.out_keys or t.in_keys)}
 
 
 def _flat(transform: Transform) -> list[Transform]:

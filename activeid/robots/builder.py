@@ -174,9 +174,13 @@ def build_scene(robot: RobotSpec) -> mujoco.MjSpec:
         spec.delete(p)
     for eq in list(spec.equalities):
         spec.delete(eq)
-    # ... and the scenery (floors, walls, lights): the scene is the robot on the project's floor.
-    for item in [*spec.worldbody.geoms, *spec.worldbody.lights]:
-        spec.delete(item)
+    # ... and its ground and lights: the scene is the robot on the project's floor.
+    ground = (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD)
+    for g in list(spec.worldbody.geoms):
+        if g.type in ground or g.name == FLOOR_NAME:
+            spec.delete(g)
+    for light in list(spec.worldbody.lights):
+        spec.delete(light)
 
     feet = set(robot.foot_geoms)
     known = {g.name for g in spec.geoms}

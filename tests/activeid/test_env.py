@@ -16,8 +16,10 @@ from tensordict import TensorDictBase
 from torchrl.envs import (
     CatTensors,
     Compose,
+    FlattenObservation,
     InitTracker,
     ObservationNorm,
+    RewardScaling,
     RewardSum,
     StepCounter,
     TransformedEnv,
@@ -415,23 +417,30 @@ def test_env_auto_reset_gives_the_data_of_torchrl_resets(wrapper: type | None) -
             assert auto["next", "episode_reward"][0, 2].item() == 3.0  # a transform's, at a reset
 
 
-def _rewriting_transforms() -> Compose:
-    """Transforms that rewrite the env's observations: in place, into a new key, and both."""
-    gs = (keys.OBS, "general_state")
-    return Compose(
-        InitTracker(),
-        RewardSum(),
-        ObservationNorm(loc=0.5, scale=3.0, in_keys=[gs], out_keys=["gs_norm"]),
-        ObservationNorm(loc=0.0, scale=100.0, in_keys=[gs]),
-        CatTensors([gs, "gs_norm"], "gs_cat", del_keys=False),
-    )
+def _rewriting_transforms(kind: str) -> Compose:
+    """Transforms that rewrite the env's observations: in place, into a new key and both, with a
+    reward transform that must not run twice ("values"); reshaping in place and deleting the
+    entries they read ("shapes")."""
+    gs, js = (keys.OBS, "general_state"), (keys.OBS, "joint_state")
+    if kind == "values":
+        return Compose(
+            InitTracker(),
+            RewardSum(),
+            ObservationNorm(loc=0.5, scale=3.0, in_keys=[gs], out_keys=["gs_norm"]),
+            ObservationNorm(loc=0.0, scale=100.0, in_keys=[gs]),
+            CatTensors([gs, "gs_norm"], "gs_cat", del_keys=False),
+            RewardScaling(loc=0.0, scale=10.0),
+        )
+    return Compose(FlattenObservation(-2, -1, in_keys=[js]), CatTensors([gs], "gs_cat"))
 
 
-def test_env_auto_reset_with_observation_transforms() -> None:
+@pytest.mark.parametrize("kind", ["values", "shapes"])
+def test_env_auto_reset_with_observation_transforms(kind: str) -> None:
     """Transforms that rewrite observations under the env's auto-reset: LeggedTransformedEnv
     gives TorchRL's resets' data bit for bit (the terminal observation transformed in done
-    rows); a plain TransformedEnv the same but in the done rows of the rewritten entries, which
-    hold the env's untransformed terminal observation (the rows of the envs not done are right)."""
+    rows, the reward transformed once); a plain TransformedEnv the same but in the done rows of
+    the rewritten entries, which hold the env's untransformed terminal observation or TorchRL's
+    NaN (the rows of the envs not done are right)."""
     runs = {}
     for name, wrapper, auto_reset in (
         ("plain", TransformedEnv, False),
@@ -439,7 +448,7 @@ def test_env_auto_reset_with_observation_transforms() -> None:
         ("transformed", TransformedEnv, True),
     ):
         base = _make(4, episode_length_s=0.1, alive_reward=1.0, auto_reset=auto_reset)
-        env = wrapper(base, _rewriting_transforms())
+        env = wrapper(base, _rewriting_transforms(kind))
         td = env.reset()
         base.step_count[0] = 2  # env 0 ends alone: partial resets
         steps = []
@@ -453,7 +462,11 @@ def test_env_auto_reset_with_observation_transforms() -> None:
     assert set(plain.keys(True, True)) == set(legged.keys(True, True))
     for key in plain.keys(True, True):
         assert torch.equal(plain.get(key), legged.get(key)), key
-    rewritten = [("next", keys.OBS, "general_state"), ("next", "gs_norm"), ("next", "gs_cat")]
+    rewritten = [("next", "gs_cat")]
+    if kind == "values":
+        rewritten += [("next", keys.OBS, "general_state"), ("next", "gs_norm")]
+    else:
+        rewritten += [("next", keys.OBS, "joint_state")]
     for key in rewritten:
         assert torch.equal(plain.get(key)[~done], transformed.get(key)[~done]), key
         assert not torch.equal(plain.get(key)[done], transformed.get(key)[done]), key

@@ -186,19 +186,27 @@ def test_mjcf_robot_valid_file_builds(tmp_path: Path) -> None:
 
 def test_mjcf_robot_scenery_is_replaced_by_the_project_floor(tmp_path: Path) -> None:
     """A robot file with its own scene (a floor plane named like the project's, a light) loads:
-    the file's world geoms and lights give way to the project's one floor and light."""
-    scene = '<geom name="floor" type="plane" size="5 5 0.1"/><light pos="0 0 4"/>'
+    the file's ground and lights give way to the project's one floor and light; other world
+    geoms (a wall, which a tendon might wrap around) stay."""
+    scene = (
+        '<geom name="floor" type="plane" size="5 5 0.1"/><light pos="0 0 4"/>'
+        '<geom name="wall" type="box" pos="3 0 0.5" size="0.1 2 0.5"/>'
+    )
     path = _write(tmp_path, _mjcf().replace("<worldbody>", "<worldbody>" + scene))
     m = load_robot_model(get_robot(str(path), foot_geoms=("left_foot", "right_foot"))).mjmodel
     world = [g for g in range(m.ngeom) if m.geom_bodyid[g] == 0]
-    assert [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in world] == ["floor"]
-    assert m.nlight == 1
+    names = sorted(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in world)
+    assert names == ["floor", "wall"]
+    floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    assert m.geom_type[floor] == mujoco.mjtGeom.mjGEOM_PLANE and m.nlight == 1
 
 
 def test_make_env_takes_one_robot_or_robot_specs(tmp_path: Path) -> None:
     """make_env takes one robot as it is (a name, not its letters) and MJCF robots as the
     RobotSpec of get_robot with their options; the recipe passes its mjcf.<name> options."""
-    from activeid.config import ConfigError, load_cfg
+    from omegaconf import OmegaConf
+
+    from activeid.config import ConfigError, load_cfg, saved_cfg
     from activeid.factory import make_env
     from activeid.training import make_env_from_cfg
 
@@ -213,6 +221,9 @@ def test_make_env_takes_one_robot_or_robot_specs(tmp_path: Path) -> None:
     cfg = load_cfg(config, [*items, "mjcf.biped.foot_geoms=[left_foot,right_foot]"])
     assert len(make_env_from_cfg(cfg).blocks[1].model.foot_geoms) == 2
     assert len(make_env_from_cfg(load_cfg(config, items)).blocks[1].model.foot_geoms) == 0
+    # A checkpoint's configuration keeps them (resume, evaluate.py).
+    saved = saved_cfg(OmegaConf.to_container(cfg, resolve=True))
+    assert list(saved.mjcf.biped.foot_geoms) == ["left_foot", "right_foot"]
     with pytest.raises(ConfigError, match="no MJCF file bipd.xml"):
         load_cfg(config, [*items, "mjcf.bipd.kp=20"])
     with pytest.raises(ConfigError, match="trunk"):
