@@ -9,42 +9,27 @@ import torch
 from tensordict import TensorDict, TensorDictBase, unravel_key
 from tensordict.utils import NestedKey
 from torchrl.envs import Compose, Transform, TransformedEnv
-from torchrl.envs.transforms import (
-    CatTensors,
-    ClipTransform,
-    DoubleToFloat,
-    DTypeCastTransform,
-    ExcludeTransform,
-    FlattenObservation,
-    ObservationNorm,
-    PermuteTransform,
-    RenameTransform,
-    SelectTransform,
-    SignTransform,
-    SqueezeTransform,
-    UnaryTransform,
-    UnsqueezeTransform,
-)
+from torchrl.envs import transforms as tr
 
 from activeid import keys
 
 #: TorchRL transforms whose ``_call`` holds no state between calls (in the form they step with),
 #: so that running it once more on the terminal observation is exact.
 STATELESS_TRANSFORMS: tuple[type[Transform], ...] = (
-    CatTensors,
-    ClipTransform,
-    DoubleToFloat,
-    DTypeCastTransform,
-    ExcludeTransform,
-    FlattenObservation,
-    ObservationNorm,
-    PermuteTransform,
-    RenameTransform,
-    SelectTransform,
-    SignTransform,
-    SqueezeTransform,
-    UnaryTransform,
-    UnsqueezeTransform,
+    tr.CatTensors,
+    tr.ClipTransform,
+    tr.DoubleToFloat,
+    tr.DTypeCastTransform,
+    tr.ExcludeTransform,
+    tr.FlattenObservation,
+    tr.ObservationNorm,
+    tr.PermuteTransform,
+    tr.RenameTransform,
+    tr.SelectTransform,
+    tr.SignTransform,
+    tr.SqueezeTransform,
+    tr.UnaryTransform,
+    tr.UnsqueezeTransform,
 )
 
 
