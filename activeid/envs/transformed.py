@@ -45,16 +45,16 @@ class LeggedTransformedEnv(TransformedEnv):
     transforms' entries (e.g. a recurrent state) go through TorchRL's fill; the data are the same.
 
     Transforms that rewrite observations (``ObservationNorm``, ``CatTensors``, ...) saw the reset
-    observation in the done rows of ``"next"``; their observation work (``Transform._call``, for
-    transforms whose step is their ``_call``, which TorchRL keeps free of state from earlier
-    steps; stateful ones such as ``RewardSum`` are left out) is run once more on the terminal
-    observation and its results written into those rows (:meth:`_transform_terminal`), so the
-    data equal those of TorchRL's resets there too. (A plain ``TransformedEnv`` leaves the env's
-    untransformed terminal observation in those rows.) Chains that rewrite nothing, such as the
-    trainer's (``InitTracker`` and the identifier's recurrent-state primer), skip that pass. One
-    difference remains: a transform that reads the constant entries (joint mask, descriptions,
-    robot id: the env's buffers, already the next episode's in done rows) sees the next
-    episode's there.
+    observation in the done rows of ``"next"``; the stateless ones (:data:`STATELESS_TRANSFORMS`)
+    are run once more (their ``_call``) on the terminal observation and on what derives from it,
+    and the results written into those rows (:meth:`_transform_terminal`), so the data equal
+    those of TorchRL's resets there too. Stateful transforms (``CatFrames``, ``VecNorm``, ...) are
+    not run twice: their outputs keep what TorchRL's native auto-reset gives them. (A plain
+    ``TransformedEnv`` leaves the env's untransformed terminal observation, or TorchRL's NaN for
+    a reshaped entry, in those rows.) Chains that rewrite nothing, such as the trainer's
+    (``InitTracker`` and the identifier's recurrent-state primer), skip that pass. One difference
+    remains: a transform that reads the constant entries (joint mask, descriptions, robot id: the
+    env's buffers, already the next episode's in done rows) sees the next episode's there.
     """
 
     _rewrites: tuple[tuple[int, ...], bool] | None = None  # (transform ids, rewrites anything)
