@@ -275,6 +275,13 @@ def validate(cfg: DictConfig) -> None:
             f"loss.num_minibatches={cfg.loss.num_minibatches} must not exceed "
             f"env.num_envs={cfg.env.num_envs} (minibatches are groups of envs): lower it"
         )
+    names = [Path(str(r)).stem if str(r).endswith(".xml") else str(r) for r in cfg.robots]
+    for name in set(names):
+        if names.count(name) > 1 and list(cfg.robots).count(name) < names.count(name):
+            raise ConfigError(
+                f"robots has two robots named {name} (an MJCF robot is named by its file): "
+                "rename one file"
+            )
     stems = {Path(str(r)).stem for r in cfg.robots if str(r).endswith(".xml")}
     for name in cfg.mjcf:
         if name not in stems:
