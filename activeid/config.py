@@ -88,8 +88,9 @@ class LossCfg:
     critic_coef: float = 1.0
     identification_coef: float = 1.0
     ppo_epochs: int = 10
-    num_minibatches: int = 16
-    """Optimizer steps per epoch. Each step's minibatch is ``1/num_minibatches`` of the envs; with
+    num_minibatches: int = 4
+    """Optimizer steps per epoch (4 suits the schema's 8 envs; the authors' 16 comes with the
+    warp overlay's 4096). Each step's minibatch is ``1/num_minibatches`` of the envs; with
     several processes every process takes that share of its own envs and the gradients are averaged,
     so one step sees the union (``num_envs / num_minibatches`` envs in all) at any process count.
     At most ``env.num_envs``; under ``torchrun`` capped at the envs per process."""

@@ -606,3 +606,8 @@ def test_env_rejects_out_of_range_options() -> None:
 
     with pytest.raises(ValueError, match="env.episode_length_s=0.0 must be"):
         make_env(num_envs=1, episode_length_s=0.0)
+
+
+def test_schema_defaults_alone_are_a_valid_configuration() -> None:
+    cfg = load_cfg(None)
+    assert cfg.loss.num_minibatches <= cfg.env.num_envs
