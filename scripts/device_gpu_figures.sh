@@ -85,8 +85,9 @@
 # H100 ran `memory` at 8192 envs, `savecache` and `base` in one call (from the precompiled cache: 95 s and 65 s), and
 # was taken back during the next (16384 envs). The nineteenth session got no machine (11 refused starts, 15:41 to
 # 16:52 UTC), nor did the twentieth (16 refused starts, 17:07 to 19:02 UTC), nor the twenty-first (12 refused
-# starts, 19:22 to 21:17 UTC), nor the twenty-second (12 refused starts, 21:33 to 23:40 UTC; it
-# made each network's gradient clip its own, three norm reductions in the captured update step instead of one). Since the twentieth session the rollout holds ~30 % less per frame (no physical
+# starts, 19:22 to 21:17 UTC), nor the twenty-second (12 refused starts, 21:33 to 23:40 UTC; it made each
+# network's gradient clip its own: three norm reductions in the captured update step instead of one).
+# Since the twentieth session the rollout holds ~30 % less per frame (no physical
 # targets) and an env count that does not fit prints an out-of-memory row instead of ending the item; since the
 # twenty-first, the GRU state is stored once (6.2 -> 5.2 KB per frame), scoring a rollout (r_id, per-robot errors,
 # GAE's critic pass) holds no rollout-sized temporaries (the per-robot errors alone were ~10.6 KB per frame: ~21 GiB
