@@ -95,7 +95,10 @@ def local_rank() -> int:
 
 
 def is_main() -> bool:
-    """True on rank 0, the only rank that logs, prints and writes checkpoints."""
+    """True on rank 0, the only rank that logs, prints and writes checkpoints (also before
+    :func:`init`, from ``torchrun``'s ``RANK`` where ``WORLD_SIZE > 1``)."""
+    if not is_distributed() and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        return int(os.environ.get("RANK", "0")) == 0
     return rank() == 0
 
 

@@ -228,3 +228,17 @@ def test_recipe_under_torchrun_then_resume_in_one_process(tmp_path: Path) -> Non
 if __name__ == "__main__":  # a rank of the torchrun launched by the ``ranks`` fixture
     torch.set_num_threads(1)
     _worker(Path(sys.argv[1]))
+
+
+def test_only_rank_zero_is_main_before_the_process_group_exists(monkeypatch) -> None:
+    """Errors found before torchrun's process group is joined (a bad setting) print once."""
+    from activeid import distributed
+
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    assert not distributed.is_main()
+    monkeypatch.setenv("RANK", "0")
+    assert distributed.is_main()
+    monkeypatch.delenv("WORLD_SIZE")
+    monkeypatch.setenv("RANK", "3")  # RANK without a world of several processes: one process
+    assert distributed.is_main()
