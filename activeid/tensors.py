@@ -16,6 +16,12 @@ def masked_write(dst: torch.Tensor, mask: torch.Tensor, value: torch.Tensor) -> 
         torch.where(mask, value, dst, out=dst)
 
 
+def where_rows(rows: torch.Tensor, value: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+    """``value`` in the rows where ``rows`` (``(N,)`` or ``(N, 1)`` bool) is set, ``other``
+    elsewhere, as a new tensor (``value`` and ``other``: ``(N, ...)``)."""
+    return torch.where(rows.reshape(rows.shape[0], *[1] * (value.dim() - 1)), value, other)
+
+
 def foreach_clone(tensors: list[torch.Tensor]) -> list[torch.Tensor]:
     """Copies of ``tensors`` made by one multi-tensor copy (``torch._foreach_copy_``: a kernel per
     dtype on CUDA instead of one per tensor)."""

@@ -50,7 +50,7 @@ from activeid.randomization import EmbodimentSampler, RandomizationCfg
 from activeid.robots import RobotSpec, get_robot
 from activeid.robots.builder import CONTROL_DT, SUBSTEPS
 from activeid.robots.model import RobotModel, load_robot_model
-from activeid.tensors import foreach_clone, masked_write
+from activeid.tensors import foreach_clone, masked_write, where_rows
 
 
 @dataclass
@@ -1019,8 +1019,7 @@ class LeggedEnv(EnvBase):
                     if current is not self._step_out.get(key):
                         if current is None or current.shape != value.shape:
                             continue  # removed or reshaped by a transform: not the env's any more
-                        rows = done.reshape(done.shape[0], *[1] * (value.dim() - 1))
-                        value = torch.where(rows, value, current)
+                        value = where_rows(done, value, current)
                     nxt.set(key, value)
                 self._pending_next, self._pending_terminal = nxt, terminal
             self._step_out = None

@@ -12,6 +12,7 @@ from torchrl.envs import Compose, Transform, TransformedEnv
 from torchrl.envs import transforms as tr
 
 from activeid import keys
+from activeid.tensors import where_rows
 
 #: TorchRL transforms whose ``_call`` holds no state between calls (in the form they step with),
 #: so that running it once more on the terminal observation is exact.
@@ -91,13 +92,14 @@ class LeggedTransformedEnv(TransformedEnv):
         entries, all rows) into the done rows of the step's ``"next"`` (``nxt``): in order, each
         transform of :data:`STATELESS_TRANSFORMS` that reads an entry the terminal holds or an
         earlier one derived (the others' outputs, and what depends on them, keep their done
-        rows), then the derived entries, entry by entry."""
+        rows), then the entries those transforms wrote, entry by entry."""
         chain = _flat(self.transform)
         ids = tuple(map(id, chain))
         if self._rewrites is not None and self._rewrites[0] == ids and not self._rewrites[1]:
             return
         view = nxt.clone(recurse=False).update(terminal)
-        derived = {unravel_key(k) for k in terminal.keys(True, True)}
+        derived = {unravel_key(k) for k in terminal.keys(True, True)}  # what the terminal feeds
+        rewritten: set[NestedKey] = set()  # what the transforms run here wrote
         unknown: set[NestedKey] = set()
         for t in chain:
             reads = {unravel_key(k) for k in t.in_keys}
@@ -107,25 +109,20 @@ class LeggedTransformedEnv(TransformedEnv):
             if isinstance(t, STATELESS_TRANSFORMS) and not reads & unknown:
                 view = t._call(view)
                 derived |= outs
+                rewritten |= outs
             else:  # a stateful transform (or one reading what it made) is not run twice
                 unknown |= outs
                 derived -= outs
-        derived -= {unravel_key(k) for k in terminal.keys(True, True)} - _outputs(chain)
+                rewritten -= outs
         done = nxt.get(keys.DONE)
         written = False
-        for key in derived:
+        for key in rewritten:
             value, current = view.get(key, None), nxt.get(key, None)
             if value is None or current is None or current.shape != value.shape:
                 continue
             written = True
-            rows = done.reshape(done.shape[0], *[1] * (value.dim() - 1))
-            nxt.set(key, torch.where(rows, value, current))
+            nxt.set(key, where_rows(done, value, current))
         self._rewrites = (ids, written)
-
-
-def _outputs(chain: list[Transform]) -> set[NestedKey]:
-    """Every entry some transform of ``chain`` writes."""
-    return {unravel_key(k) for t in chain for k in (t.out_keys or t.in_keys)}
 
 
 def _flat(transform: Transform) -> list[Transform]:
