@@ -276,23 +276,25 @@ def validate(cfg: DictConfig) -> None:
             f"loss.num_minibatches={cfg.loss.num_minibatches} must not exceed "
             f"env.num_envs={cfg.env.num_envs} (minibatches are groups of envs): lower it"
         )
-    names = [Path(str(r)).stem if str(r).endswith(".xml") else str(r) for r in cfg.robots]
-    for name in set(names):
-        if names.count(name) > 1 and list(cfg.robots).count(name) < names.count(name):
+    # A robot's name: the registered one, or an MJCF file's stem.
+    named = [(Path(str(r)).stem if str(r).endswith(".xml") else str(r), str(r)) for r in cfg.robots]
+    names = [name for name, _ in named]
+    for name in sorted(set(names)):
+        entries = [entry for n, entry in named if n == name]
+        if len(set(entries)) < len(entries):
+            raise ConfigError(f"robots lists {entries[0]} more than once")
+        if len(entries) > 1:
             raise ConfigError(
                 f"robots has two robots named {name} (an MJCF robot is named by its file): "
                 "rename one file"
             )
-    stems = {Path(str(r)).stem for r in cfg.robots if str(r).endswith(".xml")}
+    stems = {name for name, entry in named if entry.endswith(".xml")}
     for name in cfg.mjcf:
         if name not in stems:
             raise ConfigError(
                 f"mjcf.{name}: robots has no MJCF file {name}.xml "
                 f"(MJCF robots: {', '.join(sorted(stems)) or 'none'})"
             )
-    if len(set(cfg.robots)) != len(cfg.robots):
-        twice = sorted({r for r in cfg.robots if list(cfg.robots).count(r) > 1})
-        raise ConfigError(f"robots lists {', '.join(twice)} more than once")
     try:
         EnvOptions(**{f.name: cfg.env[f.name] for f in fields(EnvOptions)}).check()
     except (TypeError, ValueError) as err:
@@ -307,21 +309,19 @@ def validate(cfg: DictConfig) -> None:
         "optim.max_grad_norm": (cfg.optim.max_grad_norm > 0, "> 0"),
         "collector.run_iterations": (cfg.collector.run_iterations >= 0, ">= 0 (0: no limit)"),
     }
+    for name in (
+        "collector.rollout_steps",
+        "collector.total_frames",
+        "loss.ppo_epochs",
+        "loss.num_minibatches",
+        "optim.lr",
+        "reward.temperature",
+        "checkpoint.every",
+    ):
+        ranges[name] = (OmegaConf.select(cfg, name) > 0, "> 0")
     for name, (ok, bound) in ranges.items():
-        if not ok:
+        if not ok:  # also false for NaN
             raise ConfigError(f"{name}={OmegaConf.select(cfg, name)} must be {bound}")
-    positive = {
-        "collector.rollout_steps": cfg.collector.rollout_steps,
-        "collector.total_frames": cfg.collector.total_frames,
-        "loss.ppo_epochs": cfg.loss.ppo_epochs,
-        "loss.num_minibatches": cfg.loss.num_minibatches,
-        "optim.lr": cfg.optim.lr,
-        "reward.temperature": cfg.reward.temperature,
-        "checkpoint.every": cfg.checkpoint.every,
-    }
-    for name, value in positive.items():
-        if value <= 0:
-            raise ConfigError(f"{name}={value} must be > 0")
     if cfg.identifier.recurrent_backend not in RECURRENT_BACKENDS:
         raise ConfigError(
             f"identifier.recurrent_backend={cfg.identifier.recurrent_backend!r}; choose one of: "
