@@ -727,7 +727,7 @@ class ActiveIdTrainer:
         }
         self.optimizer.step()
         out = {k: v.detach().float().mean() for k, v in losses.items()}
-        out["grad_norm"] = torch.stack(list(norms.values())).square().sum().sqrt()
+        out["grad_norm"] = torch.linalg.vector_norm(torch.stack(list(norms.values())))
         out.update({f"grad_norm_{name}": norm for name, norm in norms.items()})
         return TensorDict(out, batch_size=[], device=self.device)
 

@@ -202,12 +202,13 @@ class IdentificationLoss(LossModule):
                 flattened batch would be replayed as one sequence across env rows).
         """
         k = self.tensor_keys
-        if self.identifier_network is not None and tensordict.batch_dims < 2:
-            raise ValueError(
-                "IdentificationLoss replays the identifier over time: it needs (N, T) sequences "
-                f"(whole env rows, time last), got batch size {tuple(tensordict.batch_size)}"
-            )
         if self.identifier_network is not None:
+            if tensordict.batch_dims < 2:
+                raise ValueError(
+                    "IdentificationLoss replays the identifier over time: it needs (N, T) "
+                    "sequences (whole env rows, time last), got batch size "
+                    f"{tuple(tensordict.batch_size)}"
+                )
             # A shallow copy: the identifier's outputs must not land in the caller's batch.
             data = self.identifier_network(tensordict.copy())
         else:
