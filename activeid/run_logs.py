@@ -2,13 +2,15 @@
 
 The recipe logs through TorchRL's ``CSVLogger``: ``<run>/scalars/<metric>.csv``, one headerless
 ``frames,value`` row per iteration, per-robot metrics in ``<run>/scalars/<robot>/``. A resumed run
-appends to the same files. :func:`read_scalars` reads them all, :func:`write_table` writes them as
+appends to the same files (from an older checkpoint than the last logged rows, it logs those frame
+counts again). :func:`read_scalars` reads them all, :func:`write_table` writes them as
 one wide CSV with a header (a column per metric, a row per logged frame count) and
 :func:`plot_run` draws the curves a person looks at first.
 """
 
 from __future__ import annotations
 
+import bisect
 import csv
 from pathlib import Path
 
@@ -30,7 +32,10 @@ ROBOT_PANELS: tuple[str, ...] = (
 
 def read_scalars(run_dir: str | Path) -> dict[str, tuple[list[float], list[float]]]:
     """Every logged metric of the run in ``run_dir``: name (``"reward_id"``,
-    ``"go2/error_total_mass"``) -> (frames, values), in logged order.
+    ``"go2/error_total_mass"``) -> (frames, values), frames increasing. Where a run was resumed
+    from a checkpoint older than its last logged rows, the frame counts go back in the file; the
+    rows logged after the resume replace the earlier ones from that frame count on (the curve of
+    the run that went on).
 
     Raises:
         FileNotFoundError: When ``run_dir`` has no ``scalars`` folder (no CSV-logged run).
@@ -44,7 +49,10 @@ def read_scalars(run_dir: str | Path) -> dict[str, tuple[list[float], list[float
         with path.open(newline="") as f:
             for row in csv.reader(f):
                 if len(row) == 2:
-                    frames.append(float(row[0]))
+                    frame = float(row[0])
+                    keep = bisect.bisect_left(frames, frame)
+                    del frames[keep:], values[keep:]
+                    frames.append(frame)
                     values.append(float(row[1]))
         out[path.relative_to(root).with_suffix("").as_posix()] = (frames, values)
     return out

@@ -1,0 +1,32 @@
+"""Reading a run's logged scalars back (activeid.run_logs)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from activeid.run_logs import read_scalars, write_table
+
+
+def test_a_resume_from_an_older_checkpoint_replaces_the_rows_it_logs_again(
+    tmp_path: Path,
+) -> None:
+    """Frames 16..64 logged, then a resume from the checkpoint at 32 logs 48 and 64 again: the
+    curve read back is the continued run's, one value per frame count, frames increasing."""
+    scalars = tmp_path / "scalars" / "go2"
+    scalars.mkdir(parents=True)
+    rows = [(16, 1.0), (32, 2.0), (48, 3.0), (64, 4.0), (48, 30.0), (64, 40.0), (80, 50.0)]
+    (scalars / "error_range.csv").write_text("".join(f"{f},{v}\n" for f, v in rows))
+    (tmp_path / "scalars" / "reward_id.csv").write_text("16,0.5\n32,0.6\n")
+    read = read_scalars(tmp_path)
+    assert read["go2/error_range"] == ([16, 32, 48, 64, 80], [1.0, 2.0, 30.0, 40.0, 50.0])
+    assert read["reward_id"] == ([16, 32], [0.5, 0.6])
+    table = write_table(read, tmp_path / "table.csv").read_text().splitlines()
+    assert table[0] == "frames,go2/error_range,reward_id"
+    assert table[3] == "48,30.0,"
+
+
+def test_a_folder_without_scalars_is_named_in_the_error(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="holds no logged scalars"):
+        read_scalars(tmp_path)
