@@ -27,7 +27,7 @@ from torchrl.envs import (
 from torchrl.envs.utils import check_env_specs
 
 from activeid import keys
-from activeid.envs import LeggedEnv, LeggedTransformedEnv
+from activeid.envs import LeggedEnv, LeggedTransformedEnv, observations
 
 # Not ``activeid.make_env``: under pytest's default import mode the test folder ``tests/activeid``
 # (on sys.path through ``tests/conftest.py``) shadows the package's ``__init__`` as a namespace.
@@ -670,11 +670,21 @@ def test_env_options_of_the_wrong_type_and_a_missing_action_are_clear_errors() -
         env.step(env.reset())
 
 
-def test_env_observation_terms_are_bounded_by_their_clip() -> None:
-    """The observation terms' specs say what the env guarantees: values clipped to [-10, 10]."""
-    env = make_env(num_envs=2, episode_length_s=0.1)
-    r = env.rollout(6, break_when_any_done=False)
+def test_env_observation_terms_are_bounded_by_their_clip(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The observation terms' specs say what the env guarantees: values clipped to [-10, 10], and
+    actions outside [-1, 1] act (and are observed as the previous action) clipped to it. With the
+    velocity scales shrunk 1000x, ordinary motion drives both terms into the clip."""
+    monkeypatch.setattr(observations, "JOINT_VELOCITY_SCALE", 0.01)
+    monkeypatch.setattr(observations, "ANGULAR_VELOCITY_SCALE", 0.005)
+    env = _make(2)
+    actions = _actions(env, 6, scale=5.0)
+    r = _run(env, actions)
     for key in (keys.JOINT_STATE, keys.GENERAL_STATE):
         spec = env.observation_spec[key]
         assert spec.space.low.min().item() == -10.0 and spec.space.high.max().item() == 10.0
-        assert spec.is_in(r["next", *key][:, -1]) and r["next", *key].abs().max() <= 10.0
+        assert spec.is_in(r["next", *key][:, -1])
+        assert r["next", *key].abs().max() == 10.0  # reached, not exceeded
+    mask = r[keys.JOINT_MASK]
+    previous = r["next", *keys.JOINT_STATE][..., 2]
+    assert (actions.abs() > 1).any()
+    assert torch.equal(previous[mask], actions.transpose(0, 1).clamp(-1, 1)[mask])

@@ -41,7 +41,9 @@ def test_default_threads_follows_omp_num_threads(
 
 
 def test_threaded_steps_equal_one_thread(monkeypatch) -> None:
-    """20 control steps of 12 envs under random targets, bitwise the same in 1 and 6 threads."""
+    """20 control steps of 12 envs under random targets, bitwise the same in one thread and in
+    three (12 envs, at least 4 per thread; the CPU count is set to 6, so that a machine with fewer
+    cores runs the same chunks)."""
     robot = load_robot_model(get_robot("go2"))
     gen = torch.Generator().manual_seed(0)
     ctrls = [
@@ -50,6 +52,7 @@ def test_threaded_steps_equal_one_thread(monkeypatch) -> None:
     runs = []
     for cores in (1, 6):
         monkeypatch.setattr(mujoco_cpu, "default_threads", lambda cores=cores: cores)
+        monkeypatch.setattr(mujoco_cpu, "_CPU_COUNT", 6)
         backend = MujocoCpuBackend(robot.mjmodel, 12)
         states = []
         for ctrl in ctrls:

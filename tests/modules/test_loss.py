@@ -119,10 +119,14 @@ def test_loss_replays_rollout_predictions(env_factory, sizes):
 def test_loss_gradients_reach_identifier_only(env_factory, sizes):
     """Backward of loss_identification fills identifier grads; actor and data stay untouched."""
     identifier, actor, _, rollout = _rollout(env_factory, sizes)
+    before = rollout.clone()
     out = IdentificationLoss(identifier)(rollout)
     out["loss_identification"].backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in identifier.parameters())
     assert all(p.grad is None for p in actor.parameters())
+    assert set(rollout.keys(True, True)) == set(before.keys(True, True))
+    for key, value in before.items(True, True):
+        assert torch.equal(rollout[key], value), key
     for key, value in out.items():
         if key != "loss_identification":
             assert not value.requires_grad, key

@@ -131,10 +131,11 @@ def test_leading_time_dimension_matches_flat_batch(obs_factory, sizes):
 
 
 def test_initial_std_is_one_and_loc_near_zero(obs_factory, sizes):
-    """At init, std is 1 at every joint and the mean is small."""
+    """At init, std is 1 at every joint (log std within 0.15 of 0; its spread over joints is
+    ~0.1) and the mean is small."""
     torch.manual_seed(0)
     loc, scale = URMA(**sizes["actor"])(*_inputs(obs_factory([3, 5], 5)))
-    torch.testing.assert_close(scale, torch.ones_like(scale), atol=0.35, rtol=0)
+    torch.testing.assert_close(scale.log(), torch.zeros_like(scale), atol=0.15, rtol=0)
     assert loc.abs().max() < 0.1
 
 
@@ -153,16 +154,24 @@ def test_gradients_are_finite(obs_factory, sizes, privileged):
 
 
 def test_privileged_critic_reads_true_descriptions(obs_factory, sizes):
-    """A privileged critic's in_keys include the targets and its value depends on them."""
+    """A privileged critic's in_keys include the targets and its value depends on them: on the
+    true general description and on the true joint descriptions of real joints, not padded ones."""
     torch.manual_seed(0)
     critic = make_urma_critic(privileged=True, **sizes["critic"])
     assert (
         K.TRUE_JOINT_DESCRIPTION in critic.in_keys and K.TRUE_GENERAL_DESCRIPTION in critic.in_keys
     )
     td = obs_factory([3, 5], 5)
-    v1 = critic(td.clone())["state_value"]
-    td[K.TRUE_GENERAL_DESCRIPTION] += 1.0
-    assert not torch.allclose(critic(td)["state_value"], v1)
+    value = critic(td.clone())["state_value"]
+    general = td.clone()
+    general[K.TRUE_GENERAL_DESCRIPTION] += 1.0
+    assert not torch.allclose(critic(general)["state_value"], value)
+    mask = td[K.JOINT_MASK]
+    real, padded = td.clone(), td.clone()
+    real[K.TRUE_JOINT_DESCRIPTION][mask] += 1.0
+    padded[K.TRUE_JOINT_DESCRIPTION][~mask] += 1.0
+    assert (critic(real)["state_value"] - value).abs().min() > 1e-6  # every env's value moves
+    torch.testing.assert_close(critic(padded)["state_value"], value, rtol=0, atol=0)
     assert K.TRUE_JOINT_DESCRIPTION not in make_urma_critic(**sizes["critic"]).in_keys
 
 

@@ -255,6 +255,11 @@ def test_portable_checkpoint_resumes_networks_with_fresh_envs(tmp_path: Path) ->
     assert resumed.iteration == 1 and resumed.frames == trainer.frames
     for a, b in zip(trainer.params, resumed.params, strict=True):
         assert torch.equal(a, b)
+    saved, restored = trainer.optimizer.state_dict(), resumed.optimizer.state_dict()
+    assert saved["state"] and restored["state"].keys() == saved["state"].keys()
+    for index, moments in saved["state"].items():
+        for name, value in moments.items():
+            assert torch.equal(restored["state"][index][name], value), (index, name)
     resumed.iteration_step()
     assert resumed.iteration == 2
 
