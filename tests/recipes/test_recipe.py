@@ -585,6 +585,8 @@ def test_each_network_is_clipped_by_its_own_gradient_norm():
         ("loss.clip_epsilon=0", "loss.clip_epsilon=0.0 must be > 0"),
         ("loss.entropy_coef=-5", "loss.entropy_coef=-5.0 must be >= 0"),
         ("optim.max_grad_norm=-1", "optim.max_grad_norm=-1.0 must be > 0"),
+        ("optim.lr=nan", "optim.lr=nan must be > 0"),
+        ("reward.temperature=0", "reward.temperature=0.0 must be > 0"),
         ("collector.run_iterations=-3", "collector.run_iterations=-3 must be >= 0"),
         ("env.episode_length_s=-1", "env.episode_length_s=-1.0 must be >= 0.02"),
         ("env.pool_size=-1", "env.pool_size=-1 must be >= 0"),

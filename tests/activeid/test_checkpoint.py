@@ -1,0 +1,71 @@
+"""Checkpoints (activeid.checkpoint): atomic writes, safe loads, and the stop request; and the
+configuration a resumed run takes from one (activeid.config.saved_cfg)."""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from activeid import checkpoint
+from activeid.checkpoint import StopRequest, load_checkpoint, save_checkpoint
+from activeid.config import ConfigError, load_cfg, saved_cfg
+
+CONFIG = Path(__file__).resolve().parents[2] / "recipes" / "configs" / "ppo_active_id.yaml"
+
+
+def test_a_write_that_fails_midway_leaves_the_previous_checkpoint_and_no_temp_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = save_checkpoint(tmp_path / "checkpoint.pt", {"iteration": 1, "w": torch.ones(3)})
+    real_save = torch.save
+
+    def half_written(state: object, f: object) -> None:
+        real_save({"iteration": 2, "w": torch.zeros(1000)}, f)
+        f.truncate(100)  # a partial file, then the failure (disk full, killed)
+        raise OSError("no space left on device")
+
+    monkeypatch.setattr(checkpoint.torch, "save", half_written)
+    with pytest.raises(OSError, match="no space left"):
+        save_checkpoint(path, {"iteration": 2})
+    assert load_checkpoint(path)["iteration"] == 1
+    assert os.listdir(tmp_path) == ["checkpoint.pt"]
+
+
+class _Payload:
+    def __reduce__(self) -> tuple:
+        return (print, ("unpickled code ran",))
+
+
+def test_a_file_holding_more_than_tensors_and_values_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "evil.pt"
+    torch.save({"x": _Payload()}, path)
+    with pytest.raises(ValueError, match="is not a checkpoint"):
+        load_checkpoint(path)
+
+
+def test_stop_request_flags_the_first_signal_interrupts_at_the_second_and_restores() -> None:
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    with StopRequest() as stop:
+        assert not stop.requested
+        signal.raise_signal(signal.SIGTERM)
+        assert stop.requested
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
+
+
+def test_saved_cfg_validates_drops_stale_keys_and_applies_overrides(
+    capsys: pytest.CaptureFixture,
+) -> None:
+    saved = OmegaConf.to_container(load_cfg(CONFIG, ["loss.gamma=0.95"]))
+    saved["loss"]["retired_option"] = 3  # a key of an older version
+    cfg = saved_cfg(saved, ["env.num_envs=4"])
+    assert cfg.loss.gamma == 0.95 and cfg.env.num_envs == 4
+    assert "loss.retired_option is no longer used" in capsys.readouterr().out
+    with pytest.raises(ConfigError, match="loss.gamma=1.5 must be in"):
+        saved_cfg(saved, ["loss.gamma=1.5"])

@@ -1,0 +1,147 @@
+"""The trainer's reward, advantages and update against independent expectations: r_id added to
+the env reward, GAE against a hand-written recursion, the minibatch schedule, the annealed
+learning rate Adam steps with, the identification coefficient and the PPO settings."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDictBase
+
+from activeid import keys
+from activeid.config import load_cfg
+from activeid.training import ActiveIdTrainer
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = ROOT / "recipes" / "configs" / "ppo_active_id.yaml"
+TINY = [
+    "robots=[go2,t1]",
+    "env.num_envs=4",
+    "collector.rollout_steps=12",
+    "collector.total_frames=192",
+    "loss.ppo_epochs=3",
+    "loss.num_minibatches=2",
+    "policy.num_slots=8",
+    "policy.core_hidden=[16]",
+    "policy.decoder_hidden=8",
+    "identifier.num_slots=8",
+    "identifier.encoder_hidden=16",
+    "identifier.gru_hidden=16",
+    "identifier.decoder_hidden=16",
+    "logger.progress_bar=false",
+]
+
+
+def _trainer(*overrides: str) -> ActiveIdTrainer:
+    return ActiveIdTrainer(load_cfg(CONFIG, [*TINY, *overrides]))
+
+
+def _scored_rollout(trainer: ActiveIdTrainer) -> tuple[TensorDictBase, torch.Tensor]:
+    """A collected rollout after the trainer's reward, and the env's own reward before it."""
+    batch = trainer.collect(trainer.cfg.collector.rollout_steps)
+    env_reward = batch["next", keys.REWARD].clone()
+    trainer.reward(batch)
+    return batch, env_reward
+
+
+def test_the_policy_reward_is_the_env_reward_plus_r_id() -> None:
+    trainer = _trainer()
+    batch, env_reward = _scored_rollout(trainer)
+    r_id = batch["next", keys.ID_REWARD]
+    assert (r_id > 0).all() and (r_id <= 1).all()
+    torch.testing.assert_close(batch["next", keys.REWARD], env_reward + r_id)
+
+
+def test_advantages_follow_the_gae_recursion() -> None:
+    """GAE with gamma 0.9 and lambda 0.5 (different, so that a swap shows): the critic's values of
+    o_t and o_{t+1}, bootstrapped except at terminations, the trace cut at every episode end."""
+    trainer = _trainer("loss.gamma=0.9", "loss.lmbda=0.5", "env.episode_length_s=0.1")
+    batch, _ = _scored_rollout(trainer)
+    trainer.advantages(batch)
+    with torch.no_grad():
+        value = trainer.critic(batch.select(*trainer.critic.in_keys).clone())["state_value"]
+        nxt = batch["next"].select(*trainer.critic.in_keys).clone()
+        next_value = trainer.critic(nxt)["state_value"]
+    reward = batch["next", keys.REWARD]
+    terminated = batch["next", keys.TERMINATED].float()
+    done = batch["next", keys.DONE].float()
+    assert done.any()  # episodes of 5 steps end inside a rollout of 12
+    expected = torch.zeros_like(reward)
+    running = torch.zeros_like(reward[:, 0])
+    for t in reversed(range(reward.shape[1])):
+        delta = reward[:, t] + 0.9 * next_value[:, t] * (1 - terminated[:, t]) - value[:, t]
+        running = delta + 0.9 * 0.5 * (1 - done[:, t]) * running
+        expected[:, t] = running
+    torch.testing.assert_close(batch["advantage"], expected, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(batch["value_target"], expected + value, rtol=1e-4, atol=1e-5)
+
+
+def test_each_epoch_steps_through_a_fresh_permutation_in_equal_minibatches(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """3 epochs x 2 minibatches of 4 of the 8 env sequences each, every env once per epoch, the
+    epochs in different orders; the reported losses are the minibatches' mean."""
+    trainer = _trainer("env.num_envs=8", "collector.rollout_steps=4")
+    batch, _ = _scored_rollout(trainer)
+    batch["row"] = torch.arange(8)[:, None].expand(8, 4).clone()
+    monkeypatch.setattr(trainer, "update_keys", lambda: ["row"])
+    monkeypatch.setattr(trainer, "advantages", lambda batch: batch)
+    seen = []
+
+    def step(sub: TensorDictBase, layout: object = None) -> dict[str, torch.Tensor]:
+        seen.append(sub["row"][:, 0].tolist())
+        assert sub.batch_size == (4, 4)
+        return {"loss": torch.tensor(float(len(seen)))}
+
+    monkeypatch.setattr(trainer, "minibatch_step", step)
+    losses = trainer.update(batch)
+    assert len(seen) == 3 * 2
+    epochs = [sorted(seen[2 * e] + seen[2 * e + 1]) for e in range(3)]
+    assert epochs == [list(range(8))] * 3
+    orders = {tuple(seen[2 * e] + seen[2 * e + 1]) for e in range(3)}
+    assert len(orders) > 1
+    assert losses["loss"] == pytest.approx(sum(range(1, 7)) / 6)
+
+
+def test_adam_steps_with_the_annealed_learning_rate(monkeypatch: pytest.MonkeyPatch) -> None:
+    """lr 1e-3 annealed linearly over 4 iterations: Adam steps with 1e-3, then 7.5e-4, and the
+    logged lr is the one it stepped with."""
+    trainer = _trainer("optim.lr=0.001", "optim.anneal_lr=true", "loss.ppo_epochs=1")
+    assert trainer.total_iterations == 4
+    stepped: list[float] = []
+    step = trainer.optimizer.step
+
+    def recording_step(*args: object, **kwargs: object) -> object:
+        stepped.append(float(trainer.optimizer.param_groups[0]["lr"]))
+        return step(*args, **kwargs)
+
+    monkeypatch.setattr(trainer.optimizer, "step", recording_step)
+    logged = [trainer.iteration_step()["lr"] for _ in range(2)]
+    assert stepped == pytest.approx([1e-3, 1e-3, 7.5e-4, 7.5e-4])
+    assert logged == pytest.approx([1e-3, 7.5e-4])
+
+
+@pytest.mark.parametrize("coef", [0.0, 1.0])
+def test_identification_coef_scales_the_identifiers_step(coef: float) -> None:
+    """With the coefficient 0 the identifier's weights do not move in an update; with 1 they do.
+    The actor moves either way."""
+    trainer = _trainer(f"loss.identification_coef={coef}", "loss.ppo_epochs=1")
+    before_id = [p.detach().clone() for p in trainer.identifier.parameters()]
+    before_actor = [p.detach().clone() for p in trainer.actor.parameters()]
+    trainer.iteration_step()
+
+    def moved(before: list[torch.Tensor], module: torch.nn.Module) -> bool:
+        after = list(module.parameters())
+        return any(not torch.equal(a, p) for a, p in zip(before, after, strict=True))
+
+    moved_id, moved_actor = moved(before_id, trainer.identifier), moved(before_actor, trainer.actor)
+    assert moved_id == (coef > 0) and moved_actor
+
+
+def test_ppo_settings_reach_the_loss() -> None:
+    trainer = _trainer("loss.clip_epsilon=0.3", "loss.normalize_advantage=false")
+    assert float(trainer.ppo_loss.clip_epsilon) == pytest.approx(0.3)
+    assert trainer.ppo_loss.normalize_advantage is False
+    assert _trainer().ppo_loss.normalize_advantage is True
