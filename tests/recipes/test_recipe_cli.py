@@ -19,14 +19,6 @@ TINY = [
     "collector.total_frames=64",
     "loss.ppo_epochs=1",
     "loss.num_minibatches=2",
-    "policy.num_slots=8",
-    "policy.core_hidden=[16]",
-    "policy.decoder_hidden=8",
-    "identifier.num_slots=8",
-    "identifier.encoder_hidden=16",
-    "identifier.gru_hidden=16",
-    "identifier.decoder_hidden=16",
-    "logger.progress_bar=false",
 ]
 
 
@@ -54,6 +46,7 @@ def test_help_prints_the_usage(recipe: ModuleType, capsys: pytest.CaptureFixture
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(
+    small_networks: list[str],
     recipe: ModuleType,
     tmp_path: Path,
     capsys: pytest.CaptureFixture,
@@ -63,19 +56,21 @@ def test_bad_input_is_one_line_and_writes_nothing(
     (tmp_path / "notes.txt").write_text("not a checkpoint")
     (tmp_path / "broken.xml").write_text("<mujoco><worldbody><body></worldbody></mujoco>")
     runs = tmp_path / "runs"
-    code = recipe.main([*TINY, f"logger.log_dir={runs}", item.format(tmp=tmp_path)])
+    code = recipe.main(
+        [*TINY, *small_networks, f"logger.log_dir={runs}", item.format(tmp=tmp_path)]
+    )
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert code == 2 and len(lines) == 1 and message in lines[0], lines
     assert not runs.exists()
 
 
 def test_new_runs_take_fresh_folders_and_resume_takes_the_checkpoints_config(
-    recipe: ModuleType, tmp_path: Path, capsys: pytest.CaptureFixture
+    small_networks: list[str], recipe: ModuleType, tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
     """A second run of the same command writes beside the first instead of over it; resume=
     alone continues a run with the settings it was started with (here not the YAML's); a
     setting the checkpoint cannot take is named in a one-line error."""
-    args = [*TINY, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
+    args = [*TINY, *small_networks, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
     args.append("collector.run_iterations=1")
     assert recipe.main(args) == 0
     assert recipe.main(args) == 0
@@ -94,7 +89,9 @@ def test_new_runs_take_fresh_folders_and_resume_takes_the_checkpoints_config(
     assert load_checkpoint(first)["iteration"] == 2
 
 
-def test_plot_run_draws_the_curves_and_writes_one_table(recipe: ModuleType, tmp_path: Path) -> None:
+def test_plot_run_draws_the_curves_and_writes_one_table(
+    small_networks: list[str], recipe: ModuleType, tmp_path: Path
+) -> None:
     """recipes/plot_run.py on a run: a PNG and one CSV with a column per logged metric and a row
     per iteration (the resumed run's rows after the first's)."""
     import csv
@@ -103,7 +100,7 @@ def test_plot_run_draws_the_curves_and_writes_one_table(recipe: ModuleType, tmp_
     plot = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(plot)
     run = tmp_path / "run"
-    args = [*TINY, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
+    args = [*TINY, *small_networks, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
     assert recipe.main([*args, "collector.run_iterations=2"]) == 0
     assert recipe.main([f"resume={run / 'checkpoint.pt'}", "collector.run_iterations=1"]) == 0
     assert plot.main([str(run), f"out={tmp_path / 'plots'}"]) == 0

@@ -4,6 +4,7 @@ learning rate Adam steps with, the identification coefficient and the PPO settin
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -23,19 +24,17 @@ TINY = [
     "collector.total_frames=192",
     "loss.ppo_epochs=3",
     "loss.num_minibatches=2",
-    "policy.num_slots=8",
-    "policy.core_hidden=[16]",
-    "policy.decoder_hidden=8",
-    "identifier.num_slots=8",
-    "identifier.encoder_hidden=16",
-    "identifier.gru_hidden=16",
-    "identifier.decoder_hidden=16",
-    "logger.progress_bar=false",
 ]
 
 
-def _trainer(*overrides: str) -> ActiveIdTrainer:
-    return ActiveIdTrainer(load_cfg(CONFIG, [*TINY, *overrides]))
+@pytest.fixture
+def make_trainer(small_networks: list[str]) -> Callable[..., ActiveIdTrainer]:
+    """A CPU trainer of small networks, with ``key=value`` overrides."""
+
+    def make(*overrides: str) -> ActiveIdTrainer:
+        return ActiveIdTrainer(load_cfg(CONFIG, [*TINY, *small_networks, *overrides]))
+
+    return make
 
 
 def _scored_rollout(trainer: ActiveIdTrainer) -> tuple[TensorDictBase, torch.Tensor]:
@@ -46,18 +45,20 @@ def _scored_rollout(trainer: ActiveIdTrainer) -> tuple[TensorDictBase, torch.Ten
     return batch, env_reward
 
 
-def test_the_policy_reward_is_the_env_reward_plus_r_id() -> None:
-    trainer = _trainer()
+def test_the_policy_reward_is_the_env_reward_plus_r_id(
+    make_trainer: Callable[..., ActiveIdTrainer],
+) -> None:
+    trainer = make_trainer()
     batch, env_reward = _scored_rollout(trainer)
     r_id = batch["next", keys.ID_REWARD]
     assert (r_id > 0).all() and (r_id <= 1).all()
     torch.testing.assert_close(batch["next", keys.REWARD], env_reward + r_id)
 
 
-def test_advantages_follow_the_gae_recursion() -> None:
+def test_advantages_follow_the_gae_recursion(make_trainer: Callable[..., ActiveIdTrainer]) -> None:
     """GAE with gamma 0.9 and lambda 0.5 (different, so that a swap shows): the critic's values of
     o_t and o_{t+1}, bootstrapped except at terminations, the trace cut at every episode end."""
-    trainer = _trainer("loss.gamma=0.9", "loss.lmbda=0.5", "env.episode_length_s=0.1")
+    trainer = make_trainer("loss.gamma=0.9", "loss.lmbda=0.5", "env.episode_length_s=0.1")
     batch, _ = _scored_rollout(trainer)
     trainer.advantages(batch)
     with torch.no_grad():
@@ -79,11 +80,11 @@ def test_advantages_follow_the_gae_recursion() -> None:
 
 
 def test_each_epoch_steps_through_a_fresh_permutation_in_equal_minibatches(
-    monkeypatch: pytest.MonkeyPatch,
+    make_trainer: Callable[..., ActiveIdTrainer], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """3 epochs x 2 minibatches of 4 of the 8 env sequences each, every env once per epoch, the
     epochs in different orders; the reported losses are the minibatches' mean."""
-    trainer = _trainer("env.num_envs=8", "collector.rollout_steps=4")
+    trainer = make_trainer("env.num_envs=8", "collector.rollout_steps=4")
     batch, _ = _scored_rollout(trainer)
     batch["row"] = torch.arange(8)[:, None].expand(8, 4).clone()
     monkeypatch.setattr(trainer, "update_keys", lambda: ["row"])
@@ -105,10 +106,12 @@ def test_each_epoch_steps_through_a_fresh_permutation_in_equal_minibatches(
     assert losses["loss"] == pytest.approx(sum(range(1, 7)) / 6)
 
 
-def test_adam_steps_with_the_annealed_learning_rate(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_adam_steps_with_the_annealed_learning_rate(
+    make_trainer: Callable[..., ActiveIdTrainer], monkeypatch: pytest.MonkeyPatch
+) -> None:
     """lr 1e-3 annealed linearly over 4 iterations: Adam steps with 1e-3, then 7.5e-4, and the
     logged lr is the one it stepped with."""
-    trainer = _trainer("optim.lr=0.001", "optim.anneal_lr=true", "loss.ppo_epochs=1")
+    trainer = make_trainer("optim.lr=0.001", "optim.anneal_lr=true", "loss.ppo_epochs=1")
     assert trainer.total_iterations == 4
     stepped: list[float] = []
     step = trainer.optimizer.step
@@ -124,10 +127,12 @@ def test_adam_steps_with_the_annealed_learning_rate(monkeypatch: pytest.MonkeyPa
 
 
 @pytest.mark.parametrize("coef", [0.0, 1.0])
-def test_identification_coef_scales_the_identifiers_step(coef: float) -> None:
+def test_identification_coef_scales_the_identifiers_step(
+    make_trainer: Callable[..., ActiveIdTrainer], coef: float
+) -> None:
     """With the coefficient 0 the identifier's weights do not move in an update; with 1 they do.
     The actor moves either way."""
-    trainer = _trainer(f"loss.identification_coef={coef}", "loss.ppo_epochs=1")
+    trainer = make_trainer(f"loss.identification_coef={coef}", "loss.ppo_epochs=1")
     before_id = [p.detach().clone() for p in trainer.identifier.parameters()]
     before_actor = [p.detach().clone() for p in trainer.actor.parameters()]
     trainer.iteration_step()
@@ -140,8 +145,8 @@ def test_identification_coef_scales_the_identifiers_step(coef: float) -> None:
     assert moved_id == (coef > 0) and moved_actor
 
 
-def test_ppo_settings_reach_the_loss() -> None:
-    trainer = _trainer("loss.clip_epsilon=0.3", "loss.normalize_advantage=false")
+def test_ppo_settings_reach_the_loss(make_trainer: Callable[..., ActiveIdTrainer]) -> None:
+    trainer = make_trainer("loss.clip_epsilon=0.3", "loss.normalize_advantage=false")
     assert float(trainer.ppo_loss.clip_epsilon) == pytest.approx(0.3)
     assert trainer.ppo_loss.normalize_advantage is False
-    assert _trainer().ppo_loss.normalize_advantage is True
+    assert make_trainer().ppo_loss.normalize_advantage is True
