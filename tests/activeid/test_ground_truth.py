@@ -360,6 +360,30 @@ def _assert_descriptions_match_mujoco(
         np.testing.assert_allclose(
             joint[:, JOINT_SLICES["mass"]][:, 0], m.body_mass[link], rtol=1e-15
         )
+        # The per-joint parameters are the ones the simulator runs with (on the joint's own link
+        # and dof), and the trunk's the trunk body's.
+        dof, jid = robot.dof_adr, robot.joint_ids
+        for name, value in (
+            ("inertia", m.body_inertia[link]),
+            ("damping", m.dof_damping[dof]),
+            ("rotor_inertia", m.dof_armature[dof]),
+            ("stiction", m.dof_frictionloss[dof]),
+            ("stiffness", m.jnt_stiffness[jid]),
+            ("range", m.jnt_range[jid]),
+        ):
+            np.testing.assert_allclose(
+                joint[:, JOINT_SLICES[name]].reshape(value.shape), value, rtol=1e-12, err_msg=name
+            )
+        trunk = robot.body_ids[0]
+        general = desc.general[i].numpy()
+        for name, value in (
+            ("trunk_mass", m.body_mass[trunk : trunk + 1]),
+            ("trunk_inertia", m.body_inertia[trunk]),
+            ("trunk_com", m.body_ipos[trunk]),
+        ):
+            np.testing.assert_allclose(
+                general[GENERAL_SLICES[name]], value, rtol=1e-12, err_msg=name
+            )
         ext = np.stack([_support_half_extents(m, d, g) for g in colliders])
         lo = np.vstack([d.geom_xpos[colliders] - ext, d.xanchor[robot.joint_ids]]).min(0)
         hi = np.vstack([d.geom_xpos[colliders] + ext, d.xanchor[robot.joint_ids]]).max(0)
