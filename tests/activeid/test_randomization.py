@@ -160,6 +160,67 @@ def test_sample_joint_parameters_within_ranges(
     assert float(samples.rotor_inertia.max()) > 0.9 * cfg.rotor_inertia[1]  # the range is used
 
 
+def _fills(x: torch.Tensor, lo: float, hi: float) -> bool:
+    """The values reach both ends of ``[lo, hi]`` (within a tenth of its width)."""
+    width = hi - lo
+    return float(x.min()) < lo + 0.1 * width and float(x.max()) > hi - 0.1 * width
+
+
+def _corr(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1])
+
+
+def test_sampled_factors_fill_their_ranges_and_are_drawn_independently(
+    robot: RobotModel, samples: EmbodimentSample
+) -> None:
+    """Each factor uses its whole documented range (a range taken from another setting, or a
+    narrowed one, would not), and factors of different links, joints and parameters are drawn
+    independently (|correlation| < 0.2 over 512 samples, whose noise is ~0.045)."""
+    cfg, nom, s = RandomizationCfg(), robot.nominal, samples.size_scale
+    s3 = s[:, None] ** 3
+    mass = samples.body_mass / (nom["body_mass"] * s3)
+    npos = nom["body_pos"] * s[:, None, None]
+    moving = [b for b in range(1, robot.num_bodies) if float(npos[0, b].norm()) > 0]
+    length = (samples.body_pos * npos).sum(-1) / (npos * npos).sum(-1).clamp_min(1e-300)
+    offset = samples.body_ipos / s[:, None, None] - nom["body_ipos"]
+    tau = nom["max_torque"]
+    nominal_axis = nom["jnt_axis"] / nom["jnt_axis"].norm(dim=-1, keepdim=True)
+    tilt = torch.arccos((samples.jnt_axis * nominal_axis).sum(-1).clamp(-1, 1))
+    ranges = {
+        "size_scale": (s, cfg.size_scale),
+        "trunk_mass_scale": (mass[:, 0], cfg.trunk_mass_scale),
+        "link_mass_scale": (mass[:, 1:], cfg.link_mass_scale),
+        "link_length_scale": (length[:, moving], cfg.link_length_scale),
+        "trunk_com_offset": (offset[:, 0], (-cfg.trunk_com_offset, cfg.trunk_com_offset)),
+        "link_com_offset": (offset[:, 1:], (-cfg.link_com_offset, cfg.link_com_offset)),
+        "axis_tilt": (tilt, (0.0, cfg.axis_tilt)),
+        "kp_scale": (samples.kp / (nom["kp"] * s**3), cfg.kp_scale),
+        "kd_scale": (samples.kd / (nom["kd"] * s**3), cfg.kd_scale),
+        "action_scale_scale": (samples.action_scale / nom["action_scale"], cfg.action_scale_scale),
+        "max_torque_scale": (samples.max_torque / (tau * s3), cfg.max_torque_scale),
+        "max_velocity_scale": (samples.max_velocity / nom["max_velocity"], cfg.max_velocity_scale),
+        "damping_per_torque": (samples.damping / tau, cfg.damping_per_torque),
+        "stiction_per_torque": (samples.stiction / tau, cfg.stiction_per_torque),
+        "stiffness_per_torque": (samples.stiffness / tau, cfg.stiffness_per_torque),
+        "rotor_inertia": (samples.rotor_inertia, cfg.rotor_inertia),
+    }
+    for name, (values, (lo, hi)) in ranges.items():
+        assert _fills(values, lo, hi), name
+    # Joint ranges move both ways from the nominal ones (where the margin does not hold them).
+    shift = samples.jnt_range[..., 0] - nom["jnt_range"][:, 0].clamp(-math.pi, math.pi)
+    assert float(shift.max()) > 0.01 and float(shift.min()) < -0.01
+    pairs = {
+        "link lengths of two links": (length[:, moving[0]], length[:, moving[-1]]),
+        "masses of two links": (mass[:, 1], mass[:, -1]),
+        "damping and stiction": (samples.damping / tau, samples.stiction / tau),
+        "stiction and stiffness": (samples.stiction / tau, samples.stiffness / tau),
+        "max torque and velocity": (samples.max_torque / (tau * s3), samples.max_velocity),
+        "kp and kd": (samples.kp / s**3, samples.kd / s**3),
+    }
+    for name, (a, b) in pairs.items():
+        assert abs(_corr(a, b)) < 0.2, name
+
+
 # --- determinism and configuration --------------------------------------------------------------
 
 
