@@ -396,6 +396,27 @@ def _assert_descriptions_match_mujoco(
         np.testing.assert_allclose(desc.bbox_min[i].numpy(), lo, atol=1e-12)
 
 
+def test_every_normalized_field_uses_its_scale() -> None:
+    """Over the four robots' default randomization, every description field reaches |z| >= 0.4
+    (a field whose scale is far too wide would barely count in the identification MSE) and none
+    exceeds 5."""
+    reach: dict[str, float] = {}
+    for name in ROBOT_NAMES:
+        robot = load_robot_model(get_robot(name))
+        sample = EmbodimentSampler(robot).sample(256, torch.Generator().manual_seed(0))
+        desc = describe(robot, sample, GroundTruth(robot).compute(sample))
+        for normalizer, values, slices in (
+            (JOINT_NORMALIZER, desc.joint, JOINT_SLICES),
+            (GENERAL_NORMALIZER, desc.general, GENERAL_SLICES),
+        ):
+            z = normalizer.normalize(values).abs()
+            z = z.flatten(0, -2).amax(0)  # per column
+            for field, columns in slices.items():
+                reach[field] = max(reach.get(field, 0.0), float(z[columns].min()))
+    low = {field: round(value, 2) for field, value in reach.items() if not 0.4 <= value < 5}
+    assert not low, low
+
+
 def test_normalizer_round_trip(
     robot: RobotModel, samples: EmbodimentSample, ground_truth: GroundTruth
 ) -> None:

@@ -124,7 +124,10 @@ def test_apply_in_chunks_keeps_the_out_keys_of_one_call() -> None:
 
     from activeid.modules.batching import apply_in_chunks
 
+    calls: list[int] = []
+
     def module(td):
+        calls.append(td.batch_size.numel())
         td.set("y", td.get("x").cumsum(1) * 2.0)
         return td
 
@@ -132,8 +135,11 @@ def test_apply_in_chunks_keeps_the_out_keys_of_one_call() -> None:
     const = torch.randn(5, 1, 4).expand(5, 3, 4)  # stored once over time
     td = TensorDict({"x": x, "c": const}, batch_size=[5, 3])
     whole = module(td.clone())
-    for max_batch in (3, 6, 100):  # 1 row, 2 rows (the last chunk shorter), one call
+    # Samples per call: rows of 3 time steps, as many whole rows as max_batch holds.
+    for max_batch, sizes in ((3, [3] * 5), (6, [6, 6, 3]), (100, [15])):
+        calls.clear()
         out = apply_in_chunks(module, td.clone(), max_batch, out_keys=["y"])
+        assert calls == sizes, max_batch
         assert set(out.keys()) == {"y"} and out.batch_size == td.batch_size
         assert torch.equal(out.get("y"), whole.get("y"))
     full = apply_in_chunks(module, td.clone(), 3)
