@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 
 from activeid import checkpoint
 from activeid.checkpoint import StopRequest, load_checkpoint, save_checkpoint
-from activeid.config import ConfigError, load_cfg, saved_cfg
+from activeid.config import ConfigError, changed_keys, load_cfg, saved_cfg
 
 CONFIG = Path(__file__).resolve().parents[2] / "recipes" / "configs" / "ppo_active_id.yaml"
 
@@ -69,3 +69,9 @@ def test_saved_cfg_validates_drops_stale_keys_and_applies_overrides(
     assert "loss.retired_option is no longer used" in capsys.readouterr().out
     with pytest.raises(ConfigError, match="loss.gamma=1.5 must be in"):
         saved_cfg(saved, ["loss.gamma=1.5"])
+
+
+def test_changed_keys_name_what_a_resume_computes_differently_not_where_it_writes() -> None:
+    saved = OmegaConf.to_container(load_cfg(CONFIG))
+    now = load_cfg(CONFIG, ["loss.gamma=0.9", "logger.exp_name=other", "resume=/x/checkpoint.pt"])
+    assert changed_keys(saved, now) == ["loss.gamma (0.99 -> 0.9)"]

@@ -594,6 +594,7 @@ def test_each_network_is_clipped_by_its_own_gradient_norm():
         ("robots=[go2,t1,go2]", "robots lists go2 more than once"),
         ("robots=[GO2]", "did you mean go2?"),
         ("robots=[/a/robot.xml,/b/robot.xml]", "two robots named robot"),
+        ("mjcf.spot.trunk=body", "mjcf.spot: robots has no MJCF file spot.xml"),
     ],
 )
 def test_values_out_of_range_are_config_errors(item: str, message: str) -> None:
