@@ -60,6 +60,8 @@ def test_advantages_follow_the_gae_recursion(make_trainer: Callable[..., ActiveI
     o_t and o_{t+1}, bootstrapped except at terminations, the trace cut at every episode end."""
     trainer = make_trainer("loss.gamma=0.9", "loss.lmbda=0.5", "env.episode_length_s=0.1")
     batch, _ = _scored_rollout(trainer)
+    for key in (keys.TERMINATED, keys.DONE):  # one termination besides the truncations
+        batch["next", key][0, 2] = True
     trainer.advantages(batch)
     with torch.no_grad():
         value = trainer.critic(batch.select(*trainer.critic.in_keys).clone())["state_value"]
@@ -68,7 +70,7 @@ def test_advantages_follow_the_gae_recursion(make_trainer: Callable[..., ActiveI
     reward = batch["next", keys.REWARD]
     terminated = batch["next", keys.TERMINATED].float()
     done = batch["next", keys.DONE].float()
-    assert done.any()  # episodes of 5 steps end inside a rollout of 12
+    assert (done - terminated).any()  # episodes of 5 steps are truncated inside 12 steps
     expected = torch.zeros_like(reward)
     running = torch.zeros_like(reward[:, 0])
     for t in reversed(range(reward.shape[1])):
