@@ -251,8 +251,11 @@ def test_portable_checkpoint_resumes_networks_with_fresh_envs(tmp_path: Path) ->
     save_checkpoint(tmp_path / "weights.pt", trainer.state_dict(env_state=False))
     assert (tmp_path / "weights.pt").stat().st_size < (tmp_path / "full.pt").stat().st_size
     resumed = ActiveIdTrainer(cfg)
+    fresh_targets = resumed.carry.get(keys.TRUE_JOINT_DESCRIPTION).clone()
     resumed.load_state_dict(load_checkpoint(tmp_path / "weights.pt"))
     assert resumed.iteration == 1 and resumed.frames == trainer.frames
+    # The fresh envs are seeded from seed + iteration: not the first iteration's embodiments again.
+    assert not torch.equal(resumed.carry.get(keys.TRUE_JOINT_DESCRIPTION), fresh_targets)
     for a, b in zip(trainer.params, resumed.params, strict=True):
         assert torch.equal(a, b)
     saved, restored = trainer.optimizer.state_dict(), resumed.optimizer.state_dict()
