@@ -225,11 +225,6 @@ def test_recipe_under_torchrun_then_resume_in_one_process(tmp_path: Path) -> Non
     assert after["world_size"] == 1 and after["iteration"] == 3 and after["frames"] == 3 * 4 * 16
 
 
-if __name__ == "__main__":  # a rank of the torchrun launched by the ``ranks`` fixture
-    torch.set_num_threads(1)
-    _worker(Path(sys.argv[1]))
-
-
 def test_only_rank_zero_is_main_before_the_process_group_exists(monkeypatch) -> None:
     """Errors found before torchrun's process group is joined (a bad setting) print once."""
     from activeid import distributed
@@ -242,3 +237,8 @@ def test_only_rank_zero_is_main_before_the_process_group_exists(monkeypatch) -> 
     monkeypatch.delenv("WORLD_SIZE")
     monkeypatch.setenv("RANK", "3")  # RANK without a world of several processes: one process
     assert distributed.is_main()
+
+
+if __name__ == "__main__":  # a rank of the torchrun launched by the ``ranks`` fixture
+    torch.set_num_threads(1)
+    _worker(Path(sys.argv[1]))
