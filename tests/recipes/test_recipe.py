@@ -258,11 +258,9 @@ def test_portable_checkpoint_resumes_networks_with_fresh_envs(tmp_path: Path) ->
     assert not torch.equal(resumed.carry.get(keys.TRUE_JOINT_DESCRIPTION), fresh_targets)
     for a, b in zip(trainer.params, resumed.params, strict=True):
         assert torch.equal(a, b)
-    saved, restored = trainer.optimizer.state_dict(), resumed.optimizer.state_dict()
-    assert saved["state"] and restored["state"].keys() == saved["state"].keys()
-    for index, moments in saved["state"].items():
-        for name, value in moments.items():
-            assert torch.equal(restored["state"][index][name], value), (index, name)
+    saved = trainer.optimizer.state_dict()["state"]
+    assert saved  # Adam's moments and step counts, per parameter: equal to the bit
+    torch.testing.assert_close(resumed.optimizer.state_dict()["state"], saved, rtol=0, atol=0)
     resumed.iteration_step()
     assert resumed.iteration == 2
 
