@@ -40,7 +40,7 @@ def main(argv: list[str]) -> int:
     if {"-h", "--help", "help"} & set(argv):
         print(__doc__.strip())
         return 0
-    state = None
+    state, claim = None, None
     try:
         resume = dict(a.split("=", 1) for a in argv if "=" in a).get("resume", "")
         if not resume:
@@ -51,12 +51,16 @@ def main(argv: list[str]) -> int:
             cfg = saved_cfg(state["config"], [*argv, f"resume={resume}"])
         distributed.init(cfg.device)  # joins torchrun's process group when WORLD_SIZE > 1
         if state is None and distributed.is_main():
-            cfg = _in_a_fresh_folder(cfg)
+            cfg, claim = _in_a_fresh_folder(cfg)
         OmegaConf.set_readonly(cfg, True)
         trainer = ActiveIdTrainer(cfg)
         if state is not None:
             _restore(trainer, state, resume)
-    except (ConfigError, RobotModelError) as err:
+    except BaseException as err:
+        if claim is not None:  # nothing is written for a run that does not start
+            claim.release()
+        if not isinstance(err, (ConfigError, RobotModelError)):
+            raise
         if distributed.is_main():
             kind = "config error" if isinstance(err, ConfigError) else "robot error"
             print(f"{kind}: {' '.join(str(err).split())}", file=sys.stderr)
@@ -95,21 +99,57 @@ def _restore(trainer: ActiveIdTrainer, state: dict, path: str) -> None:
         print(f"note: resuming with settings changed from the checkpoint's: {', '.join(changed)}")
 
 
-def _in_a_fresh_folder(cfg: DictConfig) -> DictConfig:
+class _FolderClaim:
+    """A run folder taken by this run: its claim file (the run's ``config.yaml``, created empty
+    and exclusively, so that of two runs started at once only one gets the folder) and the
+    folders the claim created, which :meth:`release` removes again while they are empty."""
+
+    def __init__(self, claim_file: Path, created: list[Path]) -> None:
+        self.claim_file = claim_file
+        self.created = created
+
+    def release(self) -> None:
+        """Give the folder back (the run did not start): the claim file and the empty folders
+        it created go."""
+        self.claim_file.unlink(missing_ok=True)
+        for folder in reversed(self.created):  # deepest first
+            try:
+                folder.rmdir()
+            except OSError:  # not empty (another run writes there) or gone
+                break
+
+
+def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim | None]:
     """``cfg`` with ``logger.exp_name`` moved to the next free name (``<name>_1``, ...) if its
     run folder already holds files, so that a new run never overwrites another's checkpoint and
-    appends to its logs."""
+    appends to its logs, and the claim on the folder it got (None with ``checkpoint_path``).
+    The folder is taken by creating its ``config.yaml`` exclusively: runs started at the same
+    time with the same name (a seed sweep) get different folders."""
     if cfg.checkpoint_path:
-        return cfg
+        return cfg, None
     root, name = Path(cfg.logger.log_dir), cfg.logger.exp_name
-    free, k = name, 0
-    while (root / free).is_dir() and any((root / free).iterdir()):
-        k += 1
-        free = f"{name}_{k}"
-    if free == name:
-        return cfg
-    print(f"note: {root / name} holds another run; this one writes to {root / free}")
-    return OmegaConf.merge(cfg, {"logger": {"exp_name": free}})
+    k = 0
+    while True:
+        free = name if k == 0 else f"{name}_{k}"
+        folder = root / free
+        missing = [p for p in (folder, *folder.parents) if not p.exists()][::-1]
+        folder.mkdir(parents=True, exist_ok=True)
+        claim_file = folder / "config.yaml"
+        try:
+            claim_file.open("x").close()
+        except FileExistsError:  # a run's folder (every run writes its config.yaml first)
+            k += 1
+            continue
+        claim = _FolderClaim(claim_file, missing)
+        if any(p != claim_file for p in folder.iterdir()):  # files of something else
+            claim_file.unlink()
+            k += 1
+            continue
+        break
+    if free != name:
+        print(f"note: {root / name} holds another run; this one writes to {folder}")
+        cfg = OmegaConf.merge(cfg, {"logger": {"exp_name": free}})
+    return cfg, claim
 
 
 def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:

@@ -89,6 +89,35 @@ def test_new_runs_take_fresh_folders_and_resume_takes_the_checkpoints_config(
     assert load_checkpoint(first)["iteration"] == 2
 
 
+def test_runs_started_at_once_take_different_folders(recipe: ModuleType, tmp_path: Path) -> None:
+    """Two runs that choose their folder before either has written anything (a seed sweep
+    started at once) still get different folders; a folder holding other files is skipped; a
+    run that does not start gives its folder back, and the folders its claim made."""
+    from omegaconf import OmegaConf
+
+    root = tmp_path / "logs" / "sweep"
+    cfg = OmegaConf.create(
+        {"checkpoint_path": "", "logger": {"log_dir": str(root), "exp_name": "run"}}
+    )
+    (root / "run_1").mkdir(parents=True)
+    (root / "run_1" / "notes.txt").write_text("someone else's")
+    first, claim_a = recipe._in_a_fresh_folder(cfg)
+    second, claim_b = recipe._in_a_fresh_folder(cfg)
+    assert (first.logger.exp_name, second.logger.exp_name) == ("run", "run_2")
+    assert sorted(p.name for p in root.iterdir()) == ["run", "run_1", "run_2"]
+    claim_b.release()
+    claim_a.release()
+    assert sorted(p.name for p in root.iterdir()) == ["run_1"]
+    assert (root / "run_1" / "notes.txt").exists()
+    fresh = OmegaConf.merge(cfg, {"logger": {"log_dir": str(tmp_path / "new" / "logs")}})
+    _, claim = recipe._in_a_fresh_folder(fresh)
+    assert (tmp_path / "new" / "logs" / "run" / "config.yaml").exists()
+    claim.release()
+    assert not (tmp_path / "new").exists()
+    with_path = OmegaConf.merge(cfg, {"checkpoint_path": str(tmp_path / "c.pt")})
+    assert recipe._in_a_fresh_folder(with_path) == (with_path, None)
+
+
 def test_plot_run_draws_the_curves_and_writes_one_table(
     small_networks: list[str], recipe: ModuleType, tmp_path: Path
 ) -> None:
