@@ -125,6 +125,30 @@ def test_sample_inertias_positive_and_physical(
     assert bool((inertia <= upper * (1 + 1e-12)).all())
 
 
+def test_each_principal_axis_gets_its_own_inertia_factor(
+    robot: RobotModel, samples: EmbodimentSample
+) -> None:
+    """The principal second moments of mass (``S_i = (I_j + I_k - I_i) / 2``) are scaled by
+    size and mass and by a factor per axis drawn from ``inertia_scale``: the ratio of two axes'
+    factors spans ``[lo / hi, hi / lo]`` (one factor for all three axes would keep each link's
+    shape and leave it at 1)."""
+    cfg, nom, s = RandomizationCfg(), robot.nominal, samples.size_scale
+
+    def second_moments(inertia: torch.Tensor) -> torch.Tensor:
+        return (inertia.sum(-1, keepdim=True) - 2 * inertia) / 2
+
+    nominal = second_moments(nom["body_inertia"])
+    solid = (nominal > 1e-9 * nom["body_inertia"].amax(-1, keepdim=True)).all(-1)  # (B,)
+    mass_factor = samples.body_mass / (nom["body_mass"] * s[:, None] ** 3)
+    factor = second_moments(samples.body_inertia)[:, solid] / (
+        nominal[solid] * (s[:, None] ** 5 * mass_factor[:, solid])[..., None]
+    )
+    lo, hi = cfg.inertia_scale
+    assert _in(factor, lo * (1 - 1e-9), hi * (1 + 1e-9))
+    ratio = (factor / factor.roll(1, dims=-1)).flatten()
+    assert float(ratio.min()) < 1.05 * lo / hi and float(ratio.max()) > 0.95 * hi / lo
+
+
 def test_sample_joint_parameters_within_ranges(
     robot: RobotModel, samples: EmbodimentSample
 ) -> None:
