@@ -688,3 +688,130 @@ def test_env_observation_terms_are_bounded_by_their_clip(monkeypatch: pytest.Mon
     previous = r["next", *keys.JOINT_STATE][..., 2]
     assert (actions.abs() > 1).any()
     assert torch.equal(previous[mask], actions.transpose(0, 1).clamp(-1, 1)[mask])
+
+
+# ------------------------------------------------- resets, episode ends and counts (audit)
+def test_env_partial_reset_zeroes_the_previous_action_of_reset_rows_only() -> None:
+    """The first observation of a new episode carries no action of the old one."""
+    env = _make(3)
+    _run(env, torch.full((2, 3, env.max_joints), 0.5))
+    prev = _partial_reset(env, [False, True, False])[keys.JOINT_STATE][..., 2]
+    j = env.blocks[0].model.num_joints
+    assert (prev[1] == 0).all()
+    assert (prev[[0, 2], :j] == 0.5).all()
+
+
+def test_env_a_fall_on_the_truncation_step_is_terminated_not_truncated() -> None:
+    """Termination wins: the bootstrap must be cut, so the step is not also truncated."""
+    env = _make(2, episode_length_s=0.1)
+    _run(env, torch.zeros(env.max_episode_steps - 1, 2, env.max_joints))
+    qpos = env.blocks[0].backend.qpos[0].clone()
+    qpos[2] = 0.05  # the trunk on the floor
+    _inject(env, 0, qpos=qpos)
+    last = _run(env, torch.zeros(1, 2, env.max_joints), env.last_td)[:, 0]
+    assert last["next", keys.TERMINATED].flatten().tolist() == [True, False]
+    assert last["next", keys.TRUNCATED].flatten().tolist() == [False, True]
+
+
+@pytest.mark.parametrize("what", ["joint_velocity", "joint_nan"])
+def test_env_a_diverging_joint_alone_terminates_and_is_counted(
+    what: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A joint velocity over ``max_joint_velocity``, or a NaN in one joint position, with the
+    root state sound, terminates that env as a NaN reset with a finite observation (the state
+    read is patched: CPU MuJoCo NaNs a whole diverged row, and the root follows its joints)."""
+    env = _make(2)
+    td = env.reset()
+    gather, j = env._gather_state, env.max_joints
+
+    def one_bad_joint() -> torch.Tensor:
+        full = gather().clone()
+        if what == "joint_velocity":
+            full[0, 13 + j] = 2 * env.cfg.max_joint_velocity  # the first joint's velocity
+        else:
+            full[0, 13] = float("nan")  # the first joint's position
+        return full
+
+    monkeypatch.setattr(env, "_gather_state", one_bad_joint)
+    out = env.step(td.set(keys.ACTION, torch.zeros(2, j)))
+    assert out["next", keys.TERMINATED].flatten().tolist() == [True, False]
+    assert out["next", keys.NAN_RESETS].flatten().tolist() == [1, 0]
+    assert torch.isfinite(out["next", *keys.JOINT_STATE]).all()
+
+
+def test_env_a_buffer_overflow_is_counted_as_overflow_not_as_divergence(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A world whose contact buffers overflowed ends with ``overflow_resets`` = 1 and, although
+    its state is garbage, ``nan_resets`` = 0."""
+    env = _make(2)
+    td = env.reset()
+    sim = env.blocks[0].backend
+    overflow = torch.tensor([True, False])
+    monkeypatch.setattr(type(sim), "overflow", property(lambda self: overflow))
+    _inject(env, 0, qvel=torch.full_like(sim.qvel[0], 1e6))
+    first = _run(env, torch.zeros(1, 2, env.max_joints), td)[:, 0]
+    assert first["next", keys.TERMINATED].flatten().tolist() == [True, False]
+    assert first["next", keys.OVERFLOW_RESETS].flatten().tolist() == [1, 0]
+    assert first["next", keys.NAN_RESETS].flatten().tolist() == [0, 0]
+
+
+def test_env_auto_reset_starts_the_next_episode_with_zero_counts() -> None:
+    """With ``auto_reset``, a diverged env's step reports the reset, and the next root (the new
+    episode's first observation) counts none, as after TorchRL's own reset."""
+    env = _make(2, auto_reset=True)
+    td = env.reset()
+    _inject(env, 0, qvel=torch.full_like(env.blocks[0].backend.qvel[0], 1e6))
+    out, root = env.step_and_maybe_reset(td.set(keys.ACTION, torch.zeros(2, env.max_joints)))
+    assert out["next", keys.NAN_RESETS].flatten().tolist() == [1, 0]
+    assert root[keys.NAN_RESETS].flatten().tolist() == [0, 0]
+
+
+def test_env_initial_joint_noise_is_symmetric_and_bounded() -> None:
+    """Start poses scatter ``init_joint_noise`` rad both ways around the nominal position."""
+    noise = 0.05
+    env = _make(64, init_joint_noise=noise, randomization=_NO_RANDOMIZATION)
+    env.reset()
+    b = env.blocks[0]
+    q = b.backend.qpos[:, b.qpos_index].float()
+    offset = q - env.q_nominal[:, : b.model.num_joints]
+    lo, hi = b.model.nominal["jnt_range"].float().unbind(-1)
+    inside = (q > lo + 1e-4) & (q < hi - 1e-4)  # not clipped at a joint limit
+    assert offset.abs().max() <= noise + 1e-6
+    assert offset[inside].min() < -0.8 * noise and offset[inside].max() > 0.8 * noise
+
+
+def test_env_actuation_is_the_sampled_embodiments() -> None:
+    """The env actuates with the embodiment its targets describe (nominal position, torque and
+    velocity limits, action scale), and the torque limit reaches the model: from rest, the
+    first step's force range is the sampled stall torque."""
+    from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
+
+    env = _make(3)
+    td = env.reset()
+    joint, general = td[keys.TRUE_JOINT_PHYSICAL], td[keys.TRUE_GENERAL_PHYSICAL]
+    j = env.blocks[0].model.num_joints
+    for buffer, field in (
+        ("q_nominal", "nominal_position"),
+        ("max_torque", "max_torque"),
+        ("max_velocity", "max_velocity"),
+    ):
+        expected = joint[:, :j, JOINT_SLICES[field]][..., 0]
+        torch.testing.assert_close(getattr(env, buffer)[:, :j], expected, msg=buffer)
+    torch.testing.assert_close(env.action_scale, general[:, GENERAL_SLICES["action_scale"]][:, 0])
+    _run(env, torch.zeros(1, 3, env.max_joints), td)
+    force_range = env.blocks[0].backend.read_field("actuator_forcerange").float()
+    limit = env.max_torque[:, :j]
+    torch.testing.assert_close(force_range, torch.stack([-limit, limit], -1))
+
+
+def test_env_torque_observation_is_scaled_by_the_nominal_limit() -> None:
+    """The torque channel divides by the robot's nominal limit, not the sampled one (which is an
+    identification target and must not reach the observation)."""
+    env = _make(2)
+    step = _run(env, torch.full((1, 2, env.max_joints), 0.7))[:, 0]
+    b = env.blocks[0]
+    force = b.backend.actuator_force.float()
+    expected = (force / b.model.nominal["max_torque"].float()).clamp(-10.0, 10.0)
+    observed = step["next", *keys.JOINT_STATE][:, : b.model.num_joints, 3]
+    torch.testing.assert_close(observed, expected)

@@ -126,6 +126,25 @@ def test_pool_refresh_replaces_entries_and_state_resumes_exactly() -> None:
     assert torch.equal(first, roll())
 
 
+def test_pool_refresh_goes_round_the_pool_and_resumes_where_it_was() -> None:
+    """Refreshes replace the oldest entries in turn (3 then 3 more of 8, not the same 3 again),
+    and a restored state continues the round where the saved run was."""
+    env = _pool_env()
+    pool = env.blocks[0].pool
+    old = pool.entries["general_phys"].clone()
+    env.refresh_pools()
+    env.refresh_pools()
+    changed = (pool.entries["general_phys"] != old).any(-1)
+    assert changed.nonzero().flatten().tolist() == [0, 1, 2, 3, 4, 5]
+    state = env.get_state()
+    env.refresh_pools()
+    after = pool.entries["general_phys"].clone()
+    other = _pool_env(seed=5)
+    other.set_state(state)
+    other.refresh_pools()
+    assert torch.equal(other.blocks[0].pool.entries["general_phys"], after)
+
+
 def _roll_with_partial_resets(env: LeggedEnv, actions: list[torch.Tensor]) -> TensorDictBase:
     """``env``'s steps under ``actions``, with every third step followed by a reset of changing
     rows (of 4 envs); the stacked ``"next"`` entries."""

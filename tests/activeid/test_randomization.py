@@ -149,6 +149,35 @@ def test_each_principal_axis_gets_its_own_inertia_factor(
     assert float(ratio.min()) < 1.05 * lo / hi and float(ratio.max()) > 0.95 * hi / lo
 
 
+def test_nominal_positions_and_both_range_ends_move_both_ways(
+    robot: RobotModel, samples: EmbodimentSample
+) -> None:
+    """Nominal positions scatter on both sides of home by up to ``nominal_offset``, and the
+    upper joint limit moves up and down (as the lower one does), each by up to
+    ``range_offset``."""
+    cfg, nom = RandomizationCfg(), robot.nominal
+    offset = samples.nominal_position - nom["home"]
+    assert float(offset.min()) < -0.5 * cfg.nominal_offset
+    assert float(offset.max()) > 0.5 * cfg.nominal_offset
+    for end in (0, 1):
+        shift = samples.jnt_range[..., end] - nom["jnt_range"][:, end].clamp(-math.pi, math.pi)
+        assert float(shift.min()) < -0.5 * cfg.range_offset, end
+        assert float(shift.max()) > 0.5 * cfg.range_offset, end
+
+
+def test_axis_tilt_angles_are_uniform_up_to_axis_tilt(
+    robot: RobotModel, samples: EmbodimentSample
+) -> None:
+    """The angle between a sampled and the nominal joint axis is uniform on ``[0, axis_tilt]``
+    (mean ``axis_tilt / 2``): the tilt is about an axis perpendicular to the joint's."""
+    tilt_max = RandomizationCfg().axis_tilt
+    axis = robot.nominal["jnt_axis"] / robot.nominal["jnt_axis"].norm(dim=-1, keepdim=True)
+    angle = torch.arccos((samples.jnt_axis * axis).sum(-1).clamp(-1.0, 1.0))
+    assert float(angle.max()) <= tilt_max + 1e-9
+    assert abs(float(angle.mean()) - tilt_max / 2) < 0.005
+    assert float(angle.max()) > 0.95 * tilt_max
+
+
 def test_sample_joint_parameters_within_ranges(
     robot: RobotModel, samples: EmbodimentSample
 ) -> None:

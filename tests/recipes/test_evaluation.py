@@ -1,0 +1,146 @@
+"""Evaluation (:mod:`activeid.evaluation`, ``recipes/evaluate.py``): which steps count, which
+embodiments are evaluated, how the baselines excite the robot, and how the report is laid out."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+import torch
+
+from activeid import evaluation, keys
+from activeid.config import load_cfg
+from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
+from activeid.evaluation import EvalResult, write_report
+from activeid.training import ActiveIdTrainer
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = ROOT / "recipes" / "configs" / "ppo_active_id.yaml"
+TINY = [
+    "robots=[go2,t1]",
+    "env.num_envs=2",
+    "collector.rollout_steps=8",
+    "collector.total_frames=16",
+    "loss.num_minibatches=2",
+    "loss.ppo_epochs=1",
+]
+FIELDS = (*JOINT_SLICES, *GENERAL_SLICES)
+
+
+def _result(method: str, scale: float = 1.0) -> EvalResult:
+    """Two envs (go2, t1) over 4 steps; the go2 env's first episode ends at step 1."""
+    error = scale * torch.tensor([[1.0, 2.0, 30.0, 40.0], [5.0, 6.0, 7.0, 8.0]])
+    valid = torch.tensor([[True, True, False, False], [True, True, True, True]])
+    return EvalResult(
+        method, ("go2", "t1"), torch.tensor([0, 1]), {k: error for k in FIELDS}, valid
+    )
+
+
+def test_final_errors_are_read_at_each_envs_last_step_of_its_first_episode() -> None:
+    """Per env the last valid step, per robot the mean over its envs; over time, steps of a
+    later episode do not count."""
+    r = _result("hold")
+    assert r.final()["mass"].tolist() == [2.0, 8.0]
+    assert r.per_robot_final() == {
+        "go2": pytest.approx(dict.fromkeys(FIELDS, 2.0)),
+        "t1": pytest.approx(dict.fromkeys(FIELDS, 8.0)),
+    }
+    assert r.per_robot_over_time()["go2"]["mass"].tolist() == [1.0, 2.0, 0.0, 0.0]
+
+
+def test_report_columns_follow_the_methods(tmp_path: Path) -> None:
+    write_report([_result("active", 1.0), _result("hold", 10.0)], tmp_path)
+    with (tmp_path / "final_errors.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    row = next(r for r in rows if r["robot"] == "t1" and r["field"] == "mass")
+    assert (float(row["active"]), float(row["hold"])) == (8.0, 80.0)
+
+
+@pytest.fixture
+def trainer(small_networks: list[str]) -> ActiveIdTrainer:
+    return ActiveIdTrainer(load_cfg(CONFIG, [*TINY, *small_networks]))
+
+
+@pytest.mark.parametrize("method", ["active", "sine"])
+def test_a_method_is_evaluated_on_held_out_embodiments_with_its_own_actions(
+    trainer: ActiveIdTrainer, method: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each robot gets ``eval.num_embodiments`` envs seeded with ``eval.seed``; the actions are
+    the policy's for ``active`` and the baseline's otherwise; an episode's last step (where it
+    ends) is still valid."""
+    cfg = load_cfg(
+        CONFIG, [*TINY, "eval.num_embodiments=3", "eval.seed=123", "env.episode_length_s=0.2"]
+    )
+    built = {}
+    make_env = evaluation.make_env_from_cfg
+
+    def spy(c, seed):  # noqa: ANN001, ANN202
+        built.update(num_envs=c.env.num_envs, seed=seed)
+        return make_env(c, seed=seed)
+
+    monkeypatch.setattr(evaluation, "make_env_from_cfg", spy)
+    result = evaluation.evaluate_method(trainer, cfg, method)
+    assert built == {"num_envs": 6, "seed": 123}
+    assert trainer.actions == ("policy" if method == "active" else method)
+    assert result.valid.shape == (6, 10) and result.robot_id.tolist() == [0, 0, 0, 1, 1, 1]
+    assert result.valid.all(), "no env falls in 0.2 s: every step, the truncating one included"
+
+
+def test_passive_excitations_hold_random_and_sine(trainer: ActiveIdTrainer) -> None:
+    """hold: zero actions; random: uniform over [-1, 1]; sine: amplitude 0.5 with a phase per
+    joint."""
+    td = trainer.carry
+    n, j = trainer.base_env.num_envs, trainer.base_env.max_joints
+    trainer.actions = "hold"
+    assert torch.equal(trainer._passive_action(td), torch.zeros(n, j))
+    trainer.actions = "random"
+    a = torch.cat([trainer._passive_action(td) for _ in range(50)])
+    assert a.min() < -0.9 and a.max() > 0.9 and abs(float(a.mean())) < 0.1
+    trainer.actions = "sine"
+    later = td.clone().set(keys.STEP_COUNT, torch.full_like(td[keys.STEP_COUNT], 7))
+    s = trainer._passive_action(later)
+    assert s.shape == (n, j) and s.abs().max() <= 0.5
+    assert s[0].unique().numel() == j
+
+
+@pytest.fixture
+def evaluate_script() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("evaluate", ROOT / "recipes" / "evaluate.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_evaluate_refuses_the_training_seed_and_gives_baselines_the_active_budget(
+    evaluate_script: ModuleType,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    small_networks: list[str],
+) -> None:
+    """Held-out embodiments need another seed than training's; with
+    ``eval.baseline_iterations=0`` each baseline's identifier trains as many iterations as the
+    checkpoint's."""
+    from activeid.checkpoint import save_checkpoint
+
+    cfg = load_cfg(CONFIG, [*TINY, *small_networks, "seed=3"])
+    trainer = ActiveIdTrainer(cfg)
+    trainer.iteration = 2
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, trainer.state_dict())
+    assert evaluate_script.main([f"checkpoint={path}", "eval.seed=3"]) == 2
+    budgets = []
+    monkeypatch.setattr(
+        evaluate_script,
+        "train_baseline",
+        lambda c, method, progress=False: (
+            budgets.append(c.eval.baseline_iterations) or ActiveIdTrainer(c, actions=method)
+        ),
+    )
+    out = tmp_path / "eval"
+    args = [f"checkpoint={path}", f"out={out}", "methods=active,hold", "eval.num_embodiments=1"]
+    assert evaluate_script.main([*args, "eval.baseline_iterations=0", "eval.seed=4"]) == 0
+    assert budgets == [2]
+    assert "hold" in (out / "table.txt").read_text()
