@@ -45,6 +45,7 @@ import torch
 from tensordict import tensorclass
 
 from activeid.robots.model import RobotModel
+from activeid.tensors import masked_write
 
 Range = tuple[float, float]
 
@@ -213,6 +214,7 @@ def write_model_fields(
     arrays: Mapping[str, np.ndarray | torch.Tensor],
     fields: Mapping[str, torch.Tensor | np.ndarray],
     rows: torch.Tensor | slice | None = None,
+    mask: torch.Tensor | None = None,
 ) -> None:
     """Write model fields into simulator arrays: the one path both backends apply samples by.
 
@@ -224,6 +226,9 @@ def write_model_fields(
             (then ``fields`` hold ``(k, *shape)`` values for ``rows``).
         fields: Field name -> values (float64 tensors, cast to the destination dtype).
         rows: Worlds to write (torch destinations only); None writes all.
+        mask: Instead of ``rows`` (torch destinations only): ``(num_worlds,)`` bool; ``fields``
+            then hold values for every world and only the masked worlds change (one
+            ``torch.where`` per field, no host synchronization).
 
     Raises:
         KeyError: When a field has no destination array.
@@ -247,6 +252,9 @@ def write_model_fields(
             # Reshaped once for all rows: a reshape per row costs as much as the row's copy.
             for d, row in zip(dst, src.reshape(len(dst), *dst[0].shape), strict=True):
                 d[...] = row
+        elif mask is not None:
+            where = mask.to(dst.device).view(-1, *([1] * (dst.dim() - 1)))
+            masked_write(dst, where, value.to(device=dst.device, dtype=dst.dtype))
         elif rows is None:
             dst.copy_(value.to(dst.dtype).reshape(dst.shape))
         else:

@@ -53,7 +53,7 @@ from mujoco_warp._src import warp_util as _mjw_warp_util
 from mujoco_warp._src.io import _default_njmax
 
 from activeid.backends.base import RANDOMIZED_FIELDS
-from activeid.randomization import DERIVED_FIELDS
+from activeid.randomization import DERIVED_FIELDS, write_model_fields
 from activeid.tensors import masked_write
 
 if TYPE_CHECKING:
@@ -537,14 +537,8 @@ class MujocoWarpBackend:
                 raise ValueError(
                     f"field {name!r}: expected shape {expected}, got {tuple(value.shape)}"
                 )
-            value = value.to(device=self.device, dtype=self.dtype)
-            if mask is not None:
-                m = mask.to(self.device).view(-1, *([1] * (dst.dim() - 1)))
-                masked_write(dst, m, value)
-            elif env_ids is None:
-                dst.copy_(value)
-            else:
-                dst[env_ids.to(self.device)] = value
+            rows = None if env_ids is None else env_ids.to(self.device)
+            write_model_fields({name: dst}, {name: value}, rows=rows, mask=mask)
             groups |= SET_CONST_GROUPS.get(name, 0)
         if recompute and groups:
             self.recompute(groups)

@@ -388,6 +388,31 @@ def test_write_model_fields_into_several_models_equals_one_by_one(robot: RobotMo
         )
 
 
+def test_write_model_fields_into_per_world_tensors_by_rows_or_mask(robot: RobotModel) -> None:
+    """Per-world torch arrays (MuJoCo-Warp's path): all worlds, the listed rows, or the masked
+    worlds of full-batch values, each cast to the array's dtype; the CPU models' numpy arrays
+    of the same rows hold the same values."""
+    sample = EmbodimentSampler(robot).sample(4, torch.Generator().manual_seed(2))
+    fields = sample.model_fields(robot)
+    nominal = {k: torch.from_numpy(getattr(robot.mjmodel, k)).float() for k in fields}
+    worlds = {k: v.expand(4, *v.shape).clone() for k, v in nominal.items()}
+    cpu = [copy.copy(robot.mjmodel) for _ in range(4)]
+    write_model_fields({k: [getattr(m, k) for m in cpu] for k in fields}, fields)
+    expected = {k: torch.from_numpy(np.stack([getattr(m, k) for m in cpu])).float() for k in fields}
+    masked = {k: v.clone() for k, v in worlds.items()}
+    write_model_fields(masked, fields, mask=torch.tensor([True, False, False, True]))
+    listed = {k: v.clone() for k, v in worlds.items()}
+    write_model_fields(listed, {k: v[[2]] for k, v in fields.items()}, rows=torch.tensor([2]))
+    write_model_fields(worlds, fields)
+    for k in fields:
+        assert masked[k].dtype == torch.float32
+        torch.testing.assert_close(worlds[k], expected[k], msg=k)
+        torch.testing.assert_close(masked[k][[0, 3]], expected[k][[0, 3]], msg=k)
+        torch.testing.assert_close(masked[k][[1, 2]], nominal[k].expand(2, *nominal[k].shape))
+        torch.testing.assert_close(listed[k][2], expected[k][2], msg=k)
+        torch.testing.assert_close(listed[k][[0, 1, 3]], nominal[k].expand(3, *nominal[k].shape))
+
+
 def test_apply_sample_equals_mjspec_rebuild(robot: RobotModel, samples: EmbodimentSample) -> None:
     """Writing a sample + ``mj_setConst`` equals rebuilding the scene with MjSpec from it.
 
