@@ -132,6 +132,9 @@ def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim | None
     while True:
         free = name if k == 0 else f"{name}_{k}"
         folder = root / free
+        if folder.exists() and not folder.is_dir():  # a file of that name
+            k += 1
+            continue
         missing = [p for p in (folder, *folder.parents) if not p.exists()][::-1]
         folder.mkdir(parents=True, exist_ok=True)
         claim_file = folder / "config.yaml"

@@ -101,13 +101,14 @@ def test_runs_started_at_once_take_different_folders(recipe: ModuleType, tmp_pat
     )
     (root / "run_1").mkdir(parents=True)
     (root / "run_1" / "notes.txt").write_text("someone else's")
+    (root / "run_2").write_text("a file, not a folder")
     first, claim_a = recipe._in_a_fresh_folder(cfg)
     second, claim_b = recipe._in_a_fresh_folder(cfg)
-    assert (first.logger.exp_name, second.logger.exp_name) == ("run", "run_2")
-    assert sorted(p.name for p in root.iterdir()) == ["run", "run_1", "run_2"]
+    assert (first.logger.exp_name, second.logger.exp_name) == ("run", "run_3")
+    assert sorted(p.name for p in root.iterdir()) == ["run", "run_1", "run_2", "run_3"]
     claim_b.release()
     claim_a.release()
-    assert sorted(p.name for p in root.iterdir()) == ["run_1"]
+    assert sorted(p.name for p in root.iterdir()) == ["run_1", "run_2"]
     assert (root / "run_1" / "notes.txt").exists()
     fresh = OmegaConf.merge(cfg, {"logger": {"log_dir": str(tmp_path / "new" / "logs")}})
     _, claim = recipe._in_a_fresh_folder(fresh)
