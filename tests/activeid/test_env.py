@@ -815,3 +815,23 @@ def test_env_torque_observation_is_scaled_by_the_nominal_limit() -> None:
     expected = (force / b.model.nominal["max_torque"].float()).clamp(-10.0, 10.0)
     observed = step["next", *keys.JOINT_STATE][:, : b.model.num_joints, 3]
     torch.testing.assert_close(observed, expected)
+
+
+@pytest.mark.parametrize("robot", ["go2", "g1"])
+def test_env_spawns_each_embodiment_just_above_the_floor(robot: str) -> None:
+    """At reset, every randomized robot is clear of the floor (no contact, nothing below it)
+    and lands within two control steps (a drop of under 8 mm), whatever its size."""
+    import mujoco
+
+    env = _make(4, robots=(robot,), init_joint_noise=0.0)
+    td = env.reset()
+    sim = env.blocks[0].backend
+    for m, d in zip(sim.models, sim.datas, strict=True):
+        mujoco.mj_forward(m, d)
+        assert d.ncon == 0
+    landed = torch.zeros(4, dtype=torch.bool)
+    for _ in range(2):
+        _run(env, torch.zeros(1, 4, env.max_joints), td)
+        td = env.last_td
+        landed |= torch.tensor([d.ncon > 0 for d in sim.datas])
+    assert landed.all()
