@@ -20,6 +20,7 @@ change it (e.g. collector.total_frames=... to train longer).
 
 from __future__ import annotations
 
+import itertools
 import sys
 from pathlib import Path
 
@@ -128,12 +129,10 @@ def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim | None
     if cfg.checkpoint_path:
         return cfg, None
     root, name = Path(cfg.logger.log_dir), cfg.logger.exp_name
-    k = 0
-    while True:
+    for k in itertools.count():
         free = name if k == 0 else f"{name}_{k}"
         folder = root / free
         if folder.exists() and not folder.is_dir():  # a file of that name
-            k += 1
             continue
         missing = [p for p in (folder, *folder.parents) if not p.exists()][::-1]
         folder.mkdir(parents=True, exist_ok=True)
@@ -141,18 +140,14 @@ def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim | None
         try:
             claim_file.open("x").close()
         except FileExistsError:  # a run's folder (every run writes its config.yaml first)
-            k += 1
             continue
-        claim = _FolderClaim(claim_file, missing)
-        if any(p != claim_file for p in folder.iterdir()):  # files of something else
-            claim_file.unlink()
-            k += 1
-            continue
-        break
+        if all(p == claim_file for p in folder.iterdir()):
+            break
+        claim_file.unlink()  # the folder holds files of something else
     if free != name:
         print(f"note: {root / name} holds another run; this one writes to {folder}")
         cfg = OmegaConf.merge(cfg, {"logger": {"exp_name": free}})
-    return cfg, claim
+    return cfg, _FolderClaim(claim_file, missing)
 
 
 def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
