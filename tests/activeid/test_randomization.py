@@ -125,59 +125,6 @@ def test_sample_inertias_positive_and_physical(
     assert bool((inertia <= upper * (1 + 1e-12)).all())
 
 
-def test_each_principal_axis_gets_its_own_inertia_factor(
-    robot: RobotModel, samples: EmbodimentSample
-) -> None:
-    """The principal second moments of mass (``S_i = (I_j + I_k - I_i) / 2``) are scaled by
-    size and mass and by a factor per axis drawn from ``inertia_scale``: the ratio of two axes'
-    factors spans ``[lo / hi, hi / lo]`` (one factor for all three axes would keep each link's
-    shape and leave it at 1)."""
-    cfg, nom, s = RandomizationCfg(), robot.nominal, samples.size_scale
-
-    def second_moments(inertia: torch.Tensor) -> torch.Tensor:
-        return (inertia.sum(-1, keepdim=True) - 2 * inertia) / 2
-
-    nominal = second_moments(nom["body_inertia"])
-    solid = (nominal > 1e-9 * nom["body_inertia"].amax(-1, keepdim=True)).all(-1)  # (B,)
-    mass_factor = samples.body_mass / (nom["body_mass"] * s[:, None] ** 3)
-    factor = second_moments(samples.body_inertia)[:, solid] / (
-        nominal[solid] * (s[:, None] ** 5 * mass_factor[:, solid])[..., None]
-    )
-    lo, hi = cfg.inertia_scale
-    assert _in(factor, lo * (1 - 1e-9), hi * (1 + 1e-9))
-    ratio = (factor / factor.roll(1, dims=-1)).flatten()
-    assert float(ratio.min()) < 1.05 * lo / hi and float(ratio.max()) > 0.95 * hi / lo
-
-
-def test_nominal_positions_and_both_range_ends_move_both_ways(
-    robot: RobotModel, samples: EmbodimentSample
-) -> None:
-    """Nominal positions scatter on both sides of home by up to ``nominal_offset``, and the
-    upper joint limit moves up and down (as the lower one does), each by up to
-    ``range_offset``."""
-    cfg, nom = RandomizationCfg(), robot.nominal
-    offset = samples.nominal_position - nom["home"]
-    assert float(offset.min()) < -0.5 * cfg.nominal_offset
-    assert float(offset.max()) > 0.5 * cfg.nominal_offset
-    for end in (0, 1):
-        shift = samples.jnt_range[..., end] - nom["jnt_range"][:, end].clamp(-math.pi, math.pi)
-        assert float(shift.min()) < -0.5 * cfg.range_offset, end
-        assert float(shift.max()) > 0.5 * cfg.range_offset, end
-
-
-def test_axis_tilt_angles_are_uniform_up_to_axis_tilt(
-    robot: RobotModel, samples: EmbodimentSample
-) -> None:
-    """The angle between a sampled and the nominal joint axis is uniform on ``[0, axis_tilt]``
-    (mean ``axis_tilt / 2``): the tilt is about an axis perpendicular to the joint's."""
-    tilt_max = RandomizationCfg().axis_tilt
-    axis = robot.nominal["jnt_axis"] / robot.nominal["jnt_axis"].norm(dim=-1, keepdim=True)
-    angle = torch.arccos((samples.jnt_axis * axis).sum(-1).clamp(-1.0, 1.0))
-    assert float(angle.max()) <= tilt_max + 1e-9
-    assert abs(float(angle.mean()) - tilt_max / 2) < 0.005
-    assert float(angle.max()) > 0.95 * tilt_max
-
-
 def test_sample_joint_parameters_within_ranges(
     robot: RobotModel, samples: EmbodimentSample
 ) -> None:
@@ -228,8 +175,18 @@ def test_sampled_factors_fill_their_ranges_and_are_drawn_independently(
 ) -> None:
     """Each factor uses its whole documented range (a range taken from another setting, or a
     narrowed one, would not), and factors of different links, joints and parameters are drawn
-    independently (|correlation| < 0.2 over 512 samples, whose noise is ~0.045)."""
+    independently (|correlation| < 0.2 over 512 samples, whose noise is ~0.045).
+
+    Link inertias: the principal second moments of mass (``S_i = (I_j + I_k - I_i) / 2``) are
+    scaled by size and mass and by a factor per axis, so the ratio of two axes' factors spans
+    ``[lo / hi, hi / lo]`` (one factor for all three axes would keep each link's shape). Axis
+    tilts are uniform in angle on ``[0, axis_tilt]`` (about an axis perpendicular to the
+    joint's). Nominal positions and both joint-range ends move both ways."""
     cfg, nom, s = RandomizationCfg(), robot.nominal, samples.size_scale
+
+    def second_moments(inertia: torch.Tensor) -> torch.Tensor:
+        return (inertia.sum(-1, keepdim=True) - 2 * inertia) / 2
+
     s3 = s[:, None] ** 3
     mass = samples.body_mass / (nom["body_mass"] * s3)
     npos = nom["body_pos"] * s[:, None, None]
@@ -239,6 +196,11 @@ def test_sampled_factors_fill_their_ranges_and_are_drawn_independently(
     tau = nom["max_torque"]
     nominal_axis = nom["jnt_axis"] / nom["jnt_axis"].norm(dim=-1, keepdim=True)
     tilt = torch.arccos((samples.jnt_axis * nominal_axis).sum(-1).clamp(-1, 1))
+    nominal_moments = second_moments(nom["body_inertia"])
+    solid = (nominal_moments > 1e-9 * nom["body_inertia"].amax(-1, keepdim=True)).all(-1)
+    inertia = second_moments(samples.body_inertia)[:, solid] / (
+        nominal_moments[solid] * (s[:, None] ** 5 * mass[:, solid])[..., None]
+    )
     ranges = {
         "size_scale": (s, cfg.size_scale),
         "trunk_mass_scale": (mass[:, 0], cfg.trunk_mass_scale),
@@ -256,12 +218,24 @@ def test_sampled_factors_fill_their_ranges_and_are_drawn_independently(
         "stiction_per_torque": (samples.stiction / tau, cfg.stiction_per_torque),
         "stiffness_per_torque": (samples.stiffness / tau, cfg.stiffness_per_torque),
         "rotor_inertia": (samples.rotor_inertia, cfg.rotor_inertia),
+        "inertia_scale": (inertia, cfg.inertia_scale),
     }
     for name, (values, (lo, hi)) in ranges.items():
         assert _fills(values, lo, hi), name
+    lo, hi = cfg.inertia_scale
+    assert _in(inertia, lo * (1 - 1e-9), hi * (1 + 1e-9))
+    ratio = (inertia / inertia.roll(1, dims=-1)).flatten()
+    assert float(ratio.min()) < 1.05 * lo / hi and float(ratio.max()) > 0.95 * hi / lo
+    assert float(tilt.max()) <= cfg.axis_tilt + 1e-9 and float(tilt.max()) > 0.95 * cfg.axis_tilt
+    assert abs(float(tilt.mean()) - cfg.axis_tilt / 2) < 0.005
+    moved = samples.nominal_position - nom["home"]
+    assert float(moved.min()) < -0.5 * cfg.nominal_offset
+    assert float(moved.max()) > 0.5 * cfg.nominal_offset
     # Joint ranges move both ways from the nominal ones (where the margin does not hold them).
-    shift = samples.jnt_range[..., 0] - nom["jnt_range"][:, 0].clamp(-math.pi, math.pi)
-    assert float(shift.max()) > 0.01 and float(shift.min()) < -0.01
+    for end in (0, 1):
+        shift = samples.jnt_range[..., end] - nom["jnt_range"][:, end].clamp(-math.pi, math.pi)
+        assert float(shift.min()) < -0.5 * cfg.range_offset, end
+        assert float(shift.max()) > 0.5 * cfg.range_offset, end
     pairs = {
         "link lengths of two links": (length[:, moving[0]], length[:, moving[-1]]),
         "masses of two links": (mass[:, 1], mass[:, -1]),
