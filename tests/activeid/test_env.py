@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import pytest
 import torch
 from tensordict import TensorDictBase
@@ -27,6 +28,7 @@ from torchrl.envs import (
 from torchrl.envs.utils import check_env_specs
 
 from activeid import keys
+from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
 from activeid.envs import LeggedEnv, LeggedTransformedEnv, observations
 
 # Not ``activeid.make_env``: under pytest's default import mode the test folder ``tests/activeid``
@@ -785,8 +787,6 @@ def test_env_actuation_is_the_sampled_embodiments() -> None:
     """The env actuates with the embodiment its targets describe (nominal position, torque and
     velocity limits, action scale), and the torque limit reaches the model: from rest, the
     first step's force range is the sampled stall torque."""
-    from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
-
     env = _make(3)
     td = env.reset()
     joint, general = td[keys.TRUE_JOINT_PHYSICAL], td[keys.TRUE_GENERAL_PHYSICAL]
@@ -821,8 +821,6 @@ def test_env_torque_observation_is_scaled_by_the_nominal_limit() -> None:
 def test_env_spawns_each_embodiment_just_above_the_floor(robot: str) -> None:
     """At reset, every randomized robot is clear of the floor (no contact, nothing below it)
     and lands within two control steps (a drop of under 8 mm), whatever its size."""
-    import mujoco
-
     env = _make(4, robots=(robot,), init_joint_noise=0.0)
     td = env.reset()
     sim = env.blocks[0].backend
