@@ -131,14 +131,13 @@ def test_evaluate_refuses_the_training_seed_and_gives_baselines_the_active_budge
     path = tmp_path / "checkpoint.pt"
     save_checkpoint(path, trainer.state_dict())
     assert evaluate_script.main([f"checkpoint={path}", "eval.seed=3"]) == 2
-    budgets = []
-    monkeypatch.setattr(
-        evaluate_script,
-        "train_baseline",
-        lambda c, method, progress=False: (
-            budgets.append(c.eval.baseline_iterations) or ActiveIdTrainer(c, actions=method)
-        ),
-    )
+    budgets, train_baseline = [], evaluate_script.train_baseline
+
+    def recording_budget(c, method: str, progress: bool = False) -> ActiveIdTrainer:  # noqa: ANN001
+        budgets.append(c.eval.baseline_iterations)
+        return train_baseline(c, method, progress)
+
+    monkeypatch.setattr(evaluate_script, "train_baseline", recording_budget)
     out = tmp_path / "eval"
     args = [f"checkpoint={path}", f"out={out}", "methods=active,hold", "eval.num_embodiments=1"]
     assert evaluate_script.main([*args, "eval.baseline_iterations=0", "eval.seed=4"]) == 0
