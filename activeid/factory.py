@@ -17,7 +17,7 @@ def make_env(
     robots: str | Path | RobotSpec | Sequence[str | Path | RobotSpec] = ("go2",),
     num_envs: int = 4,
     device: str = "cpu",
-    seed: int = 0,
+    seed: int | None = 0,
     randomization: RandomizationCfg | dict | None = None,
     backend_options: dict | None = None,
     **env_options: Any,
@@ -33,7 +33,7 @@ def make_env(
             envs are split among them.
         num_envs: Total number of envs.
         device: Torch device (``"cuda"`` for warp on a GPU).
-        seed: Seed of the env's generator.
+        seed: Seed of the env's generator (None: a fresh one from the operating system).
         randomization: Randomization ranges (a :class:`RandomizationCfg` or a dict of its fields).
         backend_options: Extra keyword arguments for the backend constructor.
         **env_options: Other :class:`EnvCfg` fields (``episode_length_s``, ``alive_reward``, ...).

@@ -23,6 +23,7 @@ import contextlib
 import functools
 import math
 import numbers
+import random
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
@@ -215,7 +216,8 @@ class LeggedEnv(EnvBase):
         cfg: The env configuration.
         backend: ``"mujoco"`` (CPU MuJoCo) or ``"warp"`` (MuJoCo-Warp).
         device: Torch device of the env and its backend (``"cuda"`` for warp on GPU).
-        seed: Seed of the env's generator (embodiments and initial states).
+        seed: Seed of the env's generator (embodiments and initial states); None draws a fresh
+            one from the operating system (a run that cannot be repeated).
         backend_options: Extra keyword arguments for the backend constructor.
     """
 
@@ -240,7 +242,7 @@ class LeggedEnv(EnvBase):
         cfg: EnvCfg | None = None,
         backend: str = "mujoco",
         device: str | torch.device = "cpu",
-        seed: int = 0,
+        seed: int | None = 0,
         backend_options: dict | None = None,
     ) -> None:
         from activeid.backends import get_backend
@@ -444,7 +446,9 @@ class LeggedEnv(EnvBase):
         )
 
     def _set_seed(self, seed: int | None) -> None:
-        seed = int(seed if seed is not None else 0)
+        """Seed the env's generators (host and device) and, with a pool, draw new pools from
+        them; ``None`` seeds them from the operating system's entropy."""
+        seed = int(seed) if seed is not None else random.SystemRandom().getrandbits(63)
         self.rng = torch.Generator().manual_seed(seed)
         self.device_rng = torch.Generator(device=self.device).manual_seed(seed)
         if self.cfg.pool_size > 0:

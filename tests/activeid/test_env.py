@@ -39,7 +39,7 @@ _NO_RANDOMIZATION = {"enabled": False}
 
 
 def _make(
-    num_envs: int = 2, robots: tuple[str, ...] = ("go2",), seed: int = 0, **options: object
+    num_envs: int = 2, robots: tuple[str, ...] = ("go2",), seed: int | None = 0, **options: object
 ) -> LeggedEnv:
     """A CPU env of ``num_envs`` envs (the factory, so that its defaults are what is tested)."""
     return make_env(backend="mujoco", robots=robots, num_envs=num_envs, seed=seed, **options)
@@ -240,6 +240,17 @@ def test_env_different_seed_differs() -> None:
     ra, rb = _run(a, actions), _run(b, actions)
     assert not torch.equal(ra[keys.TRUE_JOINT_PHYSICAL], rb[keys.TRUE_JOINT_PHYSICAL])
     assert not torch.equal(ra["next", keys.OBS, "joint_state"], rb["next", keys.OBS, "joint_state"])
+
+
+def test_env_seed_none_draws_a_fresh_seed() -> None:
+    """``seed=None`` (at construction or in ``set_seed``) gives a fresh seed each time, not a
+    fixed default: two such envs, or one env reseeded, get different embodiments."""
+    a, b, fixed = _make(2, seed=None), _make(2, seed=None), _make(2, seed=0)
+    truth = [e.reset()[keys.TRUE_JOINT_PHYSICAL] for e in (a, b, fixed)]
+    assert not torch.equal(truth[0], truth[1])
+    assert not torch.equal(truth[0], truth[2]) and not torch.equal(truth[1], truth[2])
+    fixed.set_seed(None)
+    assert not torch.equal(fixed.reset()[keys.TRUE_JOINT_PHYSICAL], truth[2])
 
 
 # --------------------------------------------------------------------------------- bad input
