@@ -11,6 +11,11 @@ Stages (each timed over a batch of ``--num`` embodiments and reported per embodi
 * ``ground_truth``: :meth:`GroundTruth.compute` (Pinocchio, a loop over embodiments);
 * ``describe``: :func:`activeid.descriptions.describe` (torch, batched).
 
+A last table gives the floor the prescribed tools set: ``mj_setConst`` and ``mj_forward`` of the
+nominal model in one thread, and the CPU time of the two stages that cannot shrink without dropping
+``mj_setConst`` or Pinocchio (``set_const`` + ``ground_truth``) spread over every core, the least
+wall-clock time they can take together.
+
 Usage::
 
     python benchmarks/embodiment_cost.py --num 4096 [--robots go2 g1] [--repeat 3] [--profile]
@@ -92,6 +97,24 @@ def bench_robot(
     return best
 
 
+def mujoco_call_us(robot: RobotModel, repeat: int = 2000) -> dict[str, float]:
+    """Microseconds per call of ``mj_setConst`` and ``mj_forward`` on ``robot``'s nominal model,
+    in this thread (best of three runs of ``repeat`` calls)."""
+    m = robot.mjmodel
+    d = mujoco.MjData(m)
+    out = {}
+    for name, fn in (("set_const", mujoco.mj_setConst), ("forward", mujoco.mj_forward)):
+        fn(m, d)
+        runs = []
+        for _ in range(3):
+            t = time.perf_counter()
+            for _ in range(repeat):
+                fn(m, d)
+            runs.append((time.perf_counter() - t) / repeat * 1e6)
+        out[name] = min(runs)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print the markdown table."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -135,6 +158,20 @@ def main(argv: list[str] | None = None) -> int:
             flag = "" if total <= TARGET_US else " (over)"
             print(f"| {robot.name} | {robot.num_joints} | {cells} | **{total:.1f}**{flag} |")
         print()
+    cores = os.cpu_count() or 1
+    print(f"Floor of the prescribed tools, microseconds ({cores} cores):\n")
+    print(
+        "| robot | mj_forward (nominal, 1 thread) | mj_setConst (nominal, 1 thread) "
+        f"| set_const + ground_truth CPU time | the same over {cores} cores |"
+    )
+    print("|---|---:|---:|---:|---:|")
+    for robot, t in rows:
+        calls = mujoco_call_us(robot)
+        fixed = (t["set_const"][1] + t["ground_truth"][1]) * 1e6
+        print(
+            f"| {robot.name} | {calls['forward']:.1f} | {calls['set_const']:.1f} | {fixed:.1f} "
+            f"| {fixed / cores:.1f} |"
+        )
     print(f"\nTarget: {TARGET_US:.0f} us per embodiment in total.")
     return 0
 
