@@ -14,7 +14,11 @@ For each robot and ``N``:
 * **physics share**: the fraction of the env loop's time spent in the simulators' ``step`` calls
   (a separate, instrumented run: :func:`physics_share`). It differs from env/raw where the env's
   own states cost the simulator more or less than raw's fresh-reset ones (random actions topple
-  robots: more contacts), so it is the one that isolates the env's overhead.
+  robots: more contacts), so it is the one that isolates the env's overhead;
+* **TorchRL bound**: the env/raw an env that does no work of its own would reach, raw's time per
+  control step over raw's plus TorchRL's own step machinery (spec handling, done flags,
+  ``step_mdp``; :class:`MachineryOnlyEnv`, the same specs, timed in the same loop). Where it is
+  near or under a target, no ``EnvBase`` reaches that target there.
 
 On the CPU (``--backend mujoco``) a second table compares ways of raw-stepping the same per-env
 models: the backend's Python loop of ``mj_step`` per env, and ``mujoco.rollout`` (its C++
@@ -25,7 +29,7 @@ control step. Warp on CUDA is timed with ``torch.cuda.synchronize`` around each 
 Every results table ends with one line per row::
 
     summary: card=<name> backend=<b> robot=<r> envs=<N> env_steps_per_s=<x> ...
-        ... raw_steps_per_s=<y> env_over_raw=<ratio> physics_share=<share>
+        ... raw_steps_per_s=<y> env_over_raw=<ratio> physics_share=<share> torchrl_bound=<b>
 
 (one line in the output, wrapped here; the card name without spaces), and the CPU rollout table
 with ``rollout_summary: card=... robot=... envs=... nthread=... loop_steps_per_s=...
@@ -55,6 +59,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from timing import card_name, print_profile, sync
+from torchrl.envs import EnvBase
 
 from activeid.envs import LeggedEnv
 from activeid.factory import make_env
@@ -74,6 +79,7 @@ class Row:
     resets_per_step: float
     ratio: float
     physics_share: float
+    machinery_bound: float
 
 
 def _timed(
@@ -215,6 +221,43 @@ def bench_raw(env: LeggedEnv, steps: int, warmup: int, repeats: int) -> float:
 
     seconds = _timed(one, steps, warmup, env.device, repeats, setup)
     return env.num_envs * steps / seconds
+
+
+class MachineryOnlyEnv(EnvBase):
+    """An env with ``env``'s specs whose ``_step`` and ``_reset`` only hand back a copy of one
+    prebuilt output (zeros, never done): what a random-action step costs in TorchRL's own
+    machinery, with no simulation and no env work.
+
+    Args:
+        env: The env whose specs, batch size and device it takes.
+    """
+
+    def __init__(self, env: LeggedEnv) -> None:
+        super().__init__(batch_size=env.batch_size, device=env.device)
+        self.full_observation_spec = env.full_observation_spec.clone()
+        self.full_action_spec = env.full_action_spec.clone()
+        self.full_reward_spec = env.full_reward_spec.clone()
+        self.full_done_spec = env.full_done_spec.clone()
+        self._obs = self.full_observation_spec.zero().update(self.full_done_spec.zero())
+        self._out = self._obs.clone().update(self.full_reward_spec.zero())
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._out.copy()
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: object) -> TensorDictBase:
+        return self._obs.copy()
+
+    def _set_seed(self, seed: int | None) -> None:
+        pass
+
+
+def machinery_bound(env: LeggedEnv, raw_steps_per_s: float, steps: int, warmup: int) -> float:
+    """The env/raw ratio of :class:`MachineryOnlyEnv` over ``env``'s raw physics: raw's seconds
+    per control step over those plus the machinery's (best of 3 runs)."""
+    bare = MachineryOnlyEnv(env)
+    machinery = _timed(_random_action_loop(bare), steps, warmup, env.device, repeats=3) / steps
+    raw = env.num_envs / raw_steps_per_s
+    return raw / (raw + machinery)
 
 
 def bench_cpu_rollout(
@@ -361,14 +404,14 @@ def print_table(rows: Sequence[Row], card: str, backend: str) -> None:
     print(f"\n### Env vs raw simulator throughput ({backend}, {card})\n")
     print(
         "| robot | envs | env steps/s | raw steps/s | env/raw | physics share of the env loop "
-        "| episode ends per env step |"
+        "| episode ends per env step | TorchRL bound |"
     )
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for r in rows:
         print(
             f"| {r.robot} | {r.num_envs} | {_fmt(r.env_steps_per_s)} | {_fmt(r.raw_steps_per_s)} "
             f"| {r.ratio:.2f} | {'-' if np.isnan(r.physics_share) else f'{r.physics_share:.2f}'} "
-            f"| {r.resets_per_step:.3f} |"
+            f"| {r.resets_per_step:.3f} | {r.machinery_bound:.2f} |"
         )
     print()
     card_id = card.replace(" ", "")
@@ -376,7 +419,8 @@ def print_table(rows: Sequence[Row], card: str, backend: str) -> None:
         print(
             f"summary: card={card_id} backend={backend} robot={r.robot} envs={r.num_envs} "
             f"env_steps_per_s={r.env_steps_per_s:.1f} raw_steps_per_s={r.raw_steps_per_s:.1f} "
-            f"env_over_raw={r.ratio:.3f} physics_share={r.physics_share:.3f}"
+            f"env_over_raw={r.ratio:.3f} physics_share={r.physics_share:.3f} "
+            f"torchrl_bound={r.machinery_bound:.3f}"
         )
 
 
@@ -528,11 +572,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         resets = float(np.mean([ends for (_, ends), _ in pairs]))
         ratio = float(np.median([e / r for (e, _), r in pairs]))
         share = physics_share(env, args.steps, warmup)
+        bound = machinery_bound(env, raw_sps, args.steps, warmup)
         label = robot if pool == 0 else f"{robot}+pool{pool}" + ("+graph" if graph else "")
         label += ("+auto_reset" if auto else "") + ("+deterministic" if det else "")
         label += ("+graph_step" if whole else "") + ("+compile_step" if comp else "")
         label += f"+nconmax{ncon}" if ncon else ""
-        rows.append(Row(label, n, env_sps, raw_sps, resets, ratio, share))
+        rows.append(Row(label, n, env_sps, raw_sps, resets, ratio, share, bound))
         if args.backend == "mujoco" and not args.no_rollout:
             rollout_rows.append(
                 (robot, n, *bench_cpu_rollout(env, args.steps, args.nthread, args.repeats))
