@@ -112,7 +112,7 @@ def _timed(
 
 
 def _random_action_loop(
-    env: LeggedEnv, on_step: Callable[[TensorDictBase], None] | None = None
+    env: EnvBase, on_step: Callable[[TensorDictBase], None] | None = None
 ) -> Callable[[], None]:
     """A function whose every call is one random-action ``step_and_maybe_reset`` of ``env``,
     continuing from a fresh reset; ``on_step`` sees each step's output."""
