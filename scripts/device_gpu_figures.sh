@@ -87,7 +87,9 @@
 # 16:52 UTC), nor did the twentieth (16 refused starts, 17:07 to 19:02 UTC), nor the twenty-first (12 refused
 # starts, 19:22 to 21:17 UTC), nor the twenty-second (12 refused starts, 21:33 to 23:40 UTC; it made each
 # network's gradient clip its own: three norm reductions in the captured update step instead of one), nor the
-# twenty-third (11 refused starts, 23:59 to 02:13 UTC; tests only, no change to what runs on the GPU).
+# twenty-third (11 refused starts, 23:59 to 02:13 UTC; tests only, no change to what runs on the GPU), nor the
+# twenty-fourth (02:30 to 04:48 UTC; the warp backend now writes through write_model_fields: run `tests` first),
+# nor the twenty-fifth (17 calls, 05:00 to 07:28 UTC; env_throughput gained a host-side TorchRL-bound column).
 # Since the twentieth session the rollout holds ~30 % less per frame (no physical
 # targets) and an env count that does not fit prints an out-of-memory row instead of ending the item; since the
 # twenty-first, the GRU state is stored once (6.2 -> 5.2 KB per frame), scoring a rollout (r_id, per-robot errors,
