@@ -528,18 +528,18 @@ class MujocoWarpBackend:
             KeyError: A field is not per-world.
             ValueError: A value has the wrong shape.
         """
-        groups = 0
+        k = self.num_envs if env_ids is None else env_ids.shape[0]
+        groups, views = 0, {}
         for name, value in fields.items():
-            dst = self.field_view(name)
-            k = self.num_envs if env_ids is None else env_ids.shape[0]
+            views[name] = dst = self.field_view(name)
             expected = (k, *dst.shape[1:])
             if tuple(value.shape) != expected:
                 raise ValueError(
                     f"field {name!r}: expected shape {expected}, got {tuple(value.shape)}"
                 )
-            rows = None if env_ids is None else env_ids.to(self.device)
-            write_model_fields({name: dst}, {name: value}, rows=rows, mask=mask)
             groups |= SET_CONST_GROUPS.get(name, 0)
+        rows = None if env_ids is None else env_ids.to(self.device)
+        write_model_fields(views, fields, rows=rows, mask=mask)
         if recompute and groups:
             self.recompute(groups)
 
