@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import importlib.util
+from collections.abc import Callable
+from pathlib import Path
+from types import ModuleType
+
 import pytest
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 
 #: Networks a few thousand parameters large: the recipe's code paths at test speed.
 SMALL_NETWORKS = (
@@ -21,3 +28,17 @@ SMALL_NETWORKS = (
 def small_networks() -> list[str]:
     """``key=value`` items for :data:`SMALL_NETWORKS` (a fresh list per test)."""
     return list(SMALL_NETWORKS)
+
+
+@pytest.fixture(scope="session")
+def load_recipe() -> Callable[[str], ModuleType]:
+    """A loader of the scripts in ``recipes/`` (not a package) as modules, by file stem
+    (``load_recipe("evaluate")`` runs ``recipes/evaluate.py``'s top level and returns it)."""
+
+    def load(stem: str) -> ModuleType:
+        spec = importlib.util.spec_from_file_location(stem, RECIPES / f"{stem}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load

@@ -4,7 +4,7 @@ embodiments are evaluated, how the baselines excite the robot, and how the repor
 from __future__ import annotations
 
 import csv
-import importlib.util
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from activeid import evaluation, keys
+from activeid.checkpoint import save_checkpoint
 from activeid.config import load_cfg
 from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
 from activeid.evaluation import EvalResult, write_report
@@ -107,11 +108,8 @@ def test_passive_excitations_hold_random_and_sine(trainer: ActiveIdTrainer) -> N
 
 
 @pytest.fixture
-def evaluate_script() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("evaluate", ROOT / "recipes" / "evaluate.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def evaluate_script(load_recipe: Callable[[str], ModuleType]) -> ModuleType:
+    return load_recipe("evaluate")
 
 
 def test_evaluate_refuses_the_training_seed_and_gives_baselines_the_active_budget(
@@ -123,8 +121,6 @@ def test_evaluate_refuses_the_training_seed_and_gives_baselines_the_active_budge
     """Held-out embodiments need another seed than training's; with
     ``eval.baseline_iterations=0`` each baseline's identifier trains as many iterations as the
     checkpoint's."""
-    from activeid.checkpoint import save_checkpoint
-
     cfg = load_cfg(CONFIG, [*TINY, *small_networks, "seed=3"])
     trainer = ActiveIdTrainer(cfg)
     trainer.iteration = 2

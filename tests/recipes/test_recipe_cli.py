@@ -3,7 +3,7 @@ nothing written), a fresh folder per new run, and resuming with the checkpoint's
 
 from __future__ import annotations
 
-import importlib.util
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
@@ -11,7 +11,6 @@ import pytest
 
 from activeid.checkpoint import load_checkpoint
 
-ROOT = Path(__file__).resolve().parents[2]
 TINY = [
     "robots=[go2,t1]",
     "env.num_envs=2",
@@ -23,11 +22,8 @@ TINY = [
 
 
 @pytest.fixture(scope="module")
-def recipe() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("recipe", ROOT / "recipes" / "ppo_active_id.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def recipe(load_recipe: Callable[[str], ModuleType]) -> ModuleType:
+    return load_recipe("ppo_active_id")
 
 
 def test_help_prints_the_usage(recipe: ModuleType, capsys: pytest.CaptureFixture) -> None:
@@ -120,15 +116,16 @@ def test_runs_started_at_once_take_different_folders(recipe: ModuleType, tmp_pat
 
 
 def test_plot_run_draws_the_curves_and_writes_one_table(
-    small_networks: list[str], recipe: ModuleType, tmp_path: Path
+    small_networks: list[str],
+    recipe: ModuleType,
+    tmp_path: Path,
+    load_recipe: Callable[[str], ModuleType],
 ) -> None:
     """recipes/plot_run.py on a run: a PNG and one CSV with a column per logged metric and a row
     per iteration (the resumed run's rows after the first's)."""
     import csv
 
-    spec = importlib.util.spec_from_file_location("plot", ROOT / "recipes" / "plot_run.py")
-    plot = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(plot)
+    plot = load_recipe("plot_run")
     run = tmp_path / "run"
     args = [*TINY, *small_networks, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
     assert recipe.main([*args, "collector.run_iterations=2"]) == 0
