@@ -10,8 +10,8 @@ Methods:
 * ``active``: the trained policy and identifier from the checkpoint;
 * ``hold``: hold the nominal pose (a = 0);
 * ``random``: uniform random actions in [-1, 1];
-* ``sine``: a per-joint chirp excitation (0.5 amplitude, random phases, frequency sweeping up to
-  2 x ``eval.sine_frequency_hz``).
+* ``sine``: a per-joint chirp excitation (0.5 amplitude, random phases, frequency sweeping linearly
+  from 0.2 x to 2 x ``eval.sine_frequency_hz`` over the episode).
 
 Each passive baseline trains its own identifier on its own data (``eval.baseline_iterations``
 identifier-only iterations on the training distribution) before it is evaluated, so the

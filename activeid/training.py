@@ -28,6 +28,7 @@ after each backward (before clipping), the metrics are reduced before they are r
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 from collections.abc import Sequence
@@ -48,6 +49,7 @@ from activeid.envs.graph import current_cuda_stream, recover_from_failed_capture
 from activeid.envs.legged_env import EnvCfg, LeggedEnv
 from activeid.envs.transformed import LeggedTransformedEnv
 from activeid.randomization import RandomizationCfg
+from activeid.robots.builder import CONTROL_DT
 
 if TYPE_CHECKING:
     from activeid.modules.batching import JointLayout
@@ -82,6 +84,14 @@ def make_env_from_cfg(
         device=cfg.device if device is None else device,
         seed=cfg.seed if seed is None else seed,
     )
+
+
+def chirp_phase(t: torch.Tensor, base_hz: float, duration_s: float) -> torch.Tensor:
+    """Phase (rad) at times ``t`` (s) of the ``sine`` baseline's chirp, whose frequency sweeps
+    linearly from 0.2 to 2 x ``base_hz`` over ``duration_s``: the integral of
+    ``2 pi base_hz (0.2 + 1.8 t / duration_s)``."""
+    duration_s = max(duration_s, 1e-6)
+    return math.tau * base_hz * (0.2 * t + 0.9 * t * t / duration_s)
 
 
 def _robot_spec(cfg: DictConfig, robot: str) -> Any:  # noqa: ANN401
@@ -461,7 +471,7 @@ class ActiveIdTrainer:
         self.frames = 0
         self.carry = self.env.reset()
         self._sine_phase = (
-            torch.rand(self.base_env.max_joints, generator=self.base_env.rng) * 6.2832
+            torch.rand(self.base_env.max_joints, generator=self.base_env.rng) * math.tau
         )
 
     # ----------------------------------------------------------------------------- collection
@@ -472,13 +482,9 @@ class ActiveIdTrainer:
         if self.actions == "random":
             return torch.rand(n, j, generator=self.base_env.rng).to(self.device) * 2 - 1
         if self.actions == "sine":
-            # A chirp per joint: frequency sweeps 0.2 -> 2 x eval.sine_frequency_hz over the
-            # episode.
-            t = td.get(keys.STEP_COUNT).float() * 0.02  # (N, 1) seconds
-            f0 = self.cfg.eval.sine_frequency_hz
-            frac = t / max(self.cfg.env.episode_length_s, 1e-6)
-            freq = f0 * (0.2 + 1.8 * frac)
-            return 0.5 * torch.sin(6.2832 * freq * t + self._sine_phase.to(self.device))
+            t = td.get(keys.STEP_COUNT).float() * CONTROL_DT  # (N, 1) seconds
+            phase = chirp_phase(t, self.cfg.eval.sine_frequency_hz, self.cfg.env.episode_length_s)
+            return 0.5 * torch.sin(phase + self._sine_phase.to(self.device))
         raise ValueError(
             f"unknown action source {self.actions!r}; choose policy, hold, random or sine"
         )

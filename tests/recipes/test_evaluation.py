@@ -4,6 +4,7 @@ embodiments are evaluated, how the baselines excite the robot, and how the repor
 from __future__ import annotations
 
 import csv
+import math
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
@@ -16,7 +17,7 @@ from activeid.checkpoint import save_checkpoint
 from activeid.config import load_cfg
 from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
 from activeid.evaluation import EvalResult, write_report
-from activeid.training import ActiveIdTrainer
+from activeid.training import ActiveIdTrainer, chirp_phase
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "recipes" / "configs" / "ppo_active_id.yaml"
@@ -105,6 +106,17 @@ def test_passive_excitations_hold_random_and_sine(trainer: ActiveIdTrainer) -> N
     s = trainer._passive_action(later)
     assert s.shape == (n, j) and s.abs().max() <= 0.5
     assert s[0].unique().numel() == j
+
+
+def test_the_sine_chirp_sweeps_from_a_fifth_to_twice_its_base_frequency() -> None:
+    """The instantaneous frequency (the phase's derivative over 2 pi) rises linearly from 0.2 x to
+    2 x ``eval.sine_frequency_hz`` over the episode."""
+    base_hz, duration = 1.5, 4.0
+    t = torch.linspace(0.0, duration, 401, dtype=torch.float64)
+    hz = torch.gradient(chirp_phase(t, base_hz, duration), spacing=(t,), edge_order=2)[0] / math.tau
+    expected = base_hz * (0.2 + 1.8 * t / duration)
+    torch.testing.assert_close(hz, expected, rtol=1e-9, atol=1e-9)
+    assert float(chirp_phase(torch.zeros(()), base_hz, duration)) == 0.0
 
 
 @pytest.fixture
