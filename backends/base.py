@@ -65,7 +65,8 @@ class PhysicsBackend(Protocol):
         ...
 
     def reset(self, mask: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor) -> None:
-        """Set the state of the rows where ``mask`` (``(N,)`` bool) is True; others untouched.
+        """Set the state of the rows where ``mask`` (``(N,)`` bool) is True; others untouched. A
+        reset row's :attr:`actuator_force` is 0 until its next step (no torque applied yet).
 
         Args:
             mask: ``(N,)`` bool rows to reset.

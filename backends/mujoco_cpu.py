@@ -146,6 +146,8 @@ class MujocoCpuBackend:
         self._qpos = np.zeros((num_envs, self.nq))
         self._qvel = np.zeros((num_envs, self.nv))
         self._force = np.zeros((num_envs, self.nu))
+        #: Envs whose simulation diverged since their last reset (reported as NaN until then).
+        self._diverged = np.zeros(num_envs, dtype=bool)
         self._gather()
 
     def _gather(self) -> None:
@@ -184,13 +186,17 @@ class MujocoCpuBackend:
             d.qpos[:] = qpos_np[i]
             d.qvel[:] = qvel_np[i]
             mujoco.mj_forward(m, d)
-            self._qpos[i], self._qvel[i], self._force[i] = d.qpos, d.qvel, d.actuator_force
+            self._qpos[i], self._qvel[i] = d.qpos, d.qvel
+            # mj_forward's actuator_force is the PD pull towards ctrl = 0 that no step applied
+            # (clipped: the true torque limit itself); the warp backend zeroes it too.
+            self._force[i] = 0.0
+            self._diverged[i] = False
 
     def step(self, ctrl: torch.Tensor, n_substeps: int) -> None:
         """Hold ``ctrl`` ``(N, nu)`` for ``n_substeps`` physics steps in every env."""
         ctrl_np = ctrl.detach().cpu().numpy()
         step = mujoco.mj_step
-        models, datas, views = self.models, self.datas, self._data_views
+        models, datas, views, diverged = self.models, self.datas, self._data_views, self._diverged
 
         def step_rows(rows: range, _: int) -> None:
             for i in rows:
@@ -200,7 +206,8 @@ class MujocoCpuBackend:
                 before = _bad_state_count(warnings)
                 step(m, d, n_substeps)  # one call: fewer GIL hand-overs between the threads
                 self._qpos[i], self._qvel[i], self._force[i] = d_qpos, d_qvel, d_force
-                if _bad_state_count(warnings) != before:
+                if diverged[i] or _bad_state_count(warnings) != before:
+                    diverged[i] = True
                     self._qpos[i] = np.nan
 
         # A control step of one env is n_substeps mj_step calls (tens of microseconds each), so
@@ -253,13 +260,18 @@ class MujocoCpuBackend:
         return torch.from_numpy(values).to(self.device)
 
     def get_state(self) -> dict[str, torch.Tensor]:
-        """Full integration state ``(N, nstate)`` (``mjSTATE_INTEGRATION``) and model fields."""
+        """Full integration state ``(N, nstate)`` (``mjSTATE_INTEGRATION``), the outputs the env
+        reads (``actuator_force (N, nu)``, ``diverged (N,)``) and the model fields."""
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         size = mujoco.mj_stateSize(self.models[0], spec)
         state = np.zeros((self.num_envs, size))
         for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
             mujoco.mj_getState(m, d, state[i], spec)
-        out = {"integration": torch.from_numpy(state)}
+        out = {
+            "integration": torch.from_numpy(state),
+            "actuator_force": torch.from_numpy(self._force.copy()),
+            "diverged": torch.from_numpy(self._diverged.copy()),
+        }
         names = dict.fromkeys((*RANDOMIZED_FIELDS, *self.derived_fields))
         out.update({f"model.{name}": self.read_field(name).cpu() for name in names})
         return out
@@ -275,3 +287,9 @@ class MujocoCpuBackend:
             mujoco.mj_setState(m, d, integration[i], mujoco.mjtState.mjSTATE_INTEGRATION)
             mujoco.mj_forward(m, d)
             self._qpos[i], self._qvel[i], self._force[i] = d.qpos, d.qvel, d.actuator_force
+        # Snapshots from before these entries existed keep mj_forward's force and no divergence.
+        if "actuator_force" in state:
+            self._force[:] = state["actuator_force"].cpu().numpy()
+        if "diverged" in state:
+            self._diverged[:] = state["diverged"].cpu().numpy()
+            self._qpos[self._diverged] = np.nan

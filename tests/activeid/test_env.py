@@ -828,6 +828,19 @@ def test_env_torque_observation_is_scaled_by_the_nominal_limit() -> None:
     torch.testing.assert_close(observed, expected)
 
 
+@pytest.mark.parametrize("auto_reset", [False, True])
+def test_env_an_episode_starts_with_no_torque_observed(auto_reset: bool) -> None:
+    """The first observation of an episode (reset, or a done row's auto-reset) shows zero torque:
+    none was applied yet. (MuJoCo's ``mj_forward`` after a reset reports the PD law's pull
+    towards ``ctrl = 0``, clipped at the sampled torque limit, an identification target.)"""
+    env = _make(2, auto_reset=auto_reset)
+    td = env.reset()
+    assert not td[keys.JOINT_STATE][..., 3].any()
+    _inject(env, 0, qvel=torch.full_like(env.blocks[0].backend.qvel[0], 1e6))
+    _, root = env.step_and_maybe_reset(td.set(keys.ACTION, torch.zeros(2, env.max_joints)))
+    assert not root[keys.JOINT_STATE][0, :, 3].any() and root[keys.JOINT_STATE][1, :, 3].any()
+
+
 @pytest.mark.parametrize("robot", ["go2", "g1"])
 def test_env_spawns_each_embodiment_just_above_the_floor(robot: str) -> None:
     """At reset, every randomized robot is clear of the floor (no contact, nothing below it)

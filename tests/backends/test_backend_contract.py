@@ -116,7 +116,9 @@ def test_backend_step_advances_qpos(
 def test_backend_reset_mask_only_touches_masked_rows(
     make_backend: Callable[[], PhysicsBackend], go2: RobotModel
 ) -> None:
-    """reset(mask) sets exactly the masked rows' state and leaves the others bitwise unchanged."""
+    """reset(mask) sets exactly the masked rows' state, with no torque applied yet (a reset row's
+    ``actuator_force`` is 0, not the PD law's pull at the new pose, which depends on the true
+    gains and limits), and leaves the others bitwise unchanged."""
     sim = make_backend()
     _reset_all(sim, go2)
     for _ in range(3):
@@ -131,9 +133,33 @@ def test_backend_reset_mask_only_touches_masked_rows(
 
     assert torch.equal(sim.qpos[0], new_qpos[0])
     assert torch.equal(sim.qvel[0], new_qvel[0])
+    assert not sim.actuator_force[0].any()
     assert torch.equal(sim.qpos[1], qpos_before[1])
     assert torch.equal(sim.qvel[1], qvel_before[1])
     assert torch.equal(sim.actuator_force[1], force_before[1])
+
+
+def test_backend_snapshot_restores_the_reported_outputs(
+    make_backend: Callable[[], PhysicsBackend], go2: RobotModel
+) -> None:
+    """set_state(get_state()) restores what the env reads (qpos, qvel, actuator_force) bit for
+    bit, and the simulation continues from there as it did the first time."""
+    sim = make_backend()
+    _reset_all(sim, go2)
+    ctrl = _home_ctrl(sim, go2)
+    sim.step(ctrl, SUBSTEPS)
+    snapshot = sim.get_state()
+    seen = [sim.qpos.clone(), sim.qvel.clone(), sim.actuator_force.clone()]
+    sim.step(ctrl, SUBSTEPS)
+    after = sim.qpos.clone()
+    sim.set_state(snapshot)
+    for restored, expected in zip((sim.qpos, sim.qvel, sim.actuator_force), seen, strict=True):
+        assert torch.equal(restored, expected)
+    sim.step(ctrl, SUBSTEPS)
+    if sim.device.type == "cpu":
+        assert torch.equal(sim.qpos, after)
+    else:  # GPU atomics are not bit-reproducible by default
+        torch.testing.assert_close(sim.qpos, after, atol=1e-5, rtol=0)
 
 
 def test_backend_write_fields_only_touches_given_rows(

@@ -61,3 +61,27 @@ def test_threaded_steps_equal_one_thread(monkeypatch) -> None:
         runs.append(torch.stack(states))
     assert torch.equal(runs[0], runs[1])
     assert not torch.equal(runs[0][0], runs[0][-1])
+
+
+def test_a_diverged_env_reads_nan_until_its_reset() -> None:
+    """An env whose step raised MuJoCo's bad-state warning reads NaN positions at that step and
+    every later one (MuJoCo itself quietly puts it back at the model's default pose), until the
+    env is reset; the other env stays finite; a snapshot keeps the flag."""
+    robot = load_robot_model(get_robot("go2"))
+    backend = MujocoCpuBackend(robot.mjmodel, 2)
+    qpos = backend.qpos.clone()
+    qpos[:, 2], qpos[:, 3] = 0.4, 1.0
+    qvel = torch.zeros(2, backend.nv, dtype=torch.float64)
+    qvel[0] = 1e12
+    everyone = torch.ones(2, dtype=torch.bool)
+    backend.reset(everyone, qpos, qvel)
+    ctrl = torch.zeros(2, backend.nu, dtype=torch.float64)
+    for _ in range(3):
+        backend.step(ctrl, 4)
+        assert backend.qpos[0].isnan().all() and backend.qpos[1].isfinite().all()
+    snapshot = backend.get_state()
+    backend.reset(everyone, qpos, torch.zeros_like(qvel))
+    backend.step(ctrl, 4)
+    assert backend.qpos.isfinite().all()
+    backend.set_state(snapshot)
+    assert backend.qpos[0].isnan().all() and backend.qpos[1].isfinite().all()
