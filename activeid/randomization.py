@@ -37,6 +37,7 @@ Set ``RandomizationCfg(enabled=False)`` to sample the nominal robot.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 
@@ -125,15 +126,30 @@ class RandomizationCfg:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            v = getattr(self, f.name)
+            v, name = getattr(self, f.name), f"randomization.{f.name}"
+            if f.name == "enabled":
+                continue
             if isinstance(v, (tuple, list)):
-                if len(v) != 2 or v[0] > v[1]:
+                if len(v) != 2 or not all(_is_finite_number(x) for x in v) or v[0] > v[1]:
                     raise ValueError(
-                        f"randomization.{f.name} must be (low, high) with low <= high, got {v}"
+                        f"{name} must be (low, high), finite numbers with low <= high, got {v}"
                     )
+                # Factors that multiply a physical quantity must keep its sign; magnitudes
+                # (damping, friction, stiffness per unit torque, rotor inertia) cannot be negative.
+                if f.name.endswith("_scale") and v[0] <= 0:
+                    raise ValueError(f"{name} is a factor and must be > 0, got {v}")
+                if v[0] < 0:
+                    raise ValueError(f"{name} is a magnitude and must be >= 0, got {v}")
                 setattr(self, f.name, (float(v[0]), float(v[1])))
-            elif isinstance(v, float) and v < 0:
-                raise ValueError(f"randomization.{f.name} must be >= 0, got {v}")
+            elif not _is_finite_number(v) or v < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+            else:
+                setattr(self, f.name, float(v))
+
+
+def _is_finite_number(value: object) -> bool:
+    """A real number (not a bool) that is neither NaN nor infinite."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
 @tensorclass

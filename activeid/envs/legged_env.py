@@ -23,6 +23,7 @@ import contextlib
 import functools
 import math
 import numbers
+import os
 import random
 import warnings
 from collections.abc import Callable, Sequence
@@ -255,7 +256,10 @@ class LeggedEnv(EnvBase):
                 "CPU device)"
             )
         cfg.check()
-        robots = list(cfg.robots)
+        # One name, path or spec alone is one robot (list("go2") would be three).
+        single = isinstance(cfg.robots, (str, os.PathLike, RobotSpec))
+        robots = [cfg.robots] if single else list(cfg.robots)
+        robots = [os.fspath(r) if isinstance(r, os.PathLike) else r for r in robots]
         if not robots:
             raise ValueError("env.robots must name at least one robot")
         if cfg.num_envs < len(robots):
@@ -774,6 +778,12 @@ class LeggedEnv(EnvBase):
             raise KeyError(
                 f"the step's input has no {keys.ACTION!r} entry ((N, J) actions in [-1, 1]); "
                 f"it holds {sorted(map(str, tensordict.keys()))}"
+            )
+        if action.shape != (self.num_envs, self.max_joints):
+            raise ValueError(
+                f"the step's {keys.ACTION!r} has shape {tuple(action.shape)}; expected "
+                f"({self.num_envs}, {self.max_joints}): (envs, joints padded to the largest "
+                "robot's count), in [-1, 1]"
             )
         action = action.to(self.device, torch.float32)
         if not self.cfg.graph_step:

@@ -30,6 +30,7 @@ from torchrl.envs.utils import check_env_specs
 from activeid import keys
 from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
 from activeid.envs import LeggedEnv, LeggedTransformedEnv, observations
+from activeid.envs.legged_env import EnvCfg
 
 # Not ``activeid.make_env``: under pytest's default import mode the test folder ``tests/activeid``
 # (on sys.path through ``tests/conftest.py``) shadows the package's ``__init__`` as a namespace.
@@ -681,6 +682,14 @@ def test_env_options_of_the_wrong_type_and_a_missing_action_are_clear_errors() -
     env = make_env(num_envs=1, alive_reward=1)  # an int is a float
     with pytest.raises(KeyError, match="no 'action' entry"):
         env.step(env.reset())
+    with pytest.raises(ValueError, match=r"has shape \(1, 11\); expected \(1, 12\)"):
+        env.step(env.reset().set(keys.ACTION, torch.zeros(1, 11)))
+
+
+def test_env_robots_may_be_one_name_or_path() -> None:
+    """``EnvCfg(robots="go2")`` is one robot, as in ``make_env`` (not the characters g, o, 2)."""
+    env = LeggedEnv(EnvCfg(robots="go2", num_envs=2))
+    assert [b.model.spec.name for b in env.blocks] == ["go2"]
 
 
 def test_env_observation_terms_are_bounded_by_their_clip(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -286,11 +286,35 @@ def test_sampler_disabled_gives_nominal(robot: RobotModel) -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"link_mass_scale": (1.3, 0.7)}, {"size_scale": (1.0,)}, {"axis_tilt": -0.1}],
-    ids=["low_above_high", "not_a_pair", "negative"],
+    [
+        {"link_mass_scale": (1.3, 0.7)},
+        {"size_scale": (1.0,)},
+        {"axis_tilt": -0.1},
+        {"link_com_offset": -1},
+        {"trunk_com_offset": float("nan")},
+        {"nominal_offset": True},
+        {"size_scale": (-1.0, -0.5)},
+        {"kp_scale": (0.0, 1.0)},
+        {"rotor_inertia": (-0.1, -0.05)},
+        {"damping_per_torque": (0.0, float("inf"))},
+    ],
+    ids=[
+        "low_above_high",
+        "not_a_pair",
+        "negative",
+        "negative_int",
+        "nan",
+        "bool",
+        "negative_factor",
+        "zero_factor",
+        "negative_magnitude_range",
+        "infinite_bound",
+    ],
 )
 def test_randomization_cfg_bad_range_raises(kwargs: dict) -> None:
-    """A reversed or malformed range or a negative magnitude raises ValueError naming it."""
+    """A reversed, malformed or non-finite range, a factor range that reaches 0 or below, a
+    negative magnitude (range or scalar, int or float) raises ValueError naming it: such robots
+    would only end every episode at its first step."""
     with pytest.raises(ValueError, match=next(iter(kwargs))):
         RandomizationCfg(**kwargs)
 
