@@ -797,10 +797,9 @@ class ActiveIdTrainer:
         errors = self.robot_errors(batch)
         # The estimates r_id left in the rollout serve only those errors: free them for the update.
         batch.get("next").exclude(*self.prediction_keys(), inplace=True)
-        t1 = time.perf_counter()
         lr = self._lr()  # the rate this update steps with (update() sets it)
         metrics = self.update(batch)
-        t_update = time.perf_counter() - t1
+        t_end = time.perf_counter()
         self.iteration += 1
         self.frames += self.frames_per_iteration
         nxt = batch.get("next")
@@ -813,7 +812,8 @@ class ActiveIdTrainer:
                 "nan_resets": float(nxt.get(keys.NAN_RESETS).sum()),
                 "overflow_resets": float(nxt.get(keys.OVERFLOW_RESETS).sum()),
                 "lr": lr,
-                "steps_per_s": self.frames_per_iteration / max(t_collect + t_update, 1e-9),
+                # The whole iteration: collection, r_id and the errors, update.
+                "steps_per_s": self.frames_per_iteration / max(t_end - t0, 1e-9),
                 "collect_steps_per_s": self.frames_per_iteration / max(t_collect, 1e-9),
                 "frames": float(self.frames),
             }

@@ -205,6 +205,20 @@ class IdentificationReward(TensorDictModuleBase):
         identifier = self.identifier
         nxt = tensordict.get("next")
         inputs = nxt.select(*identifier.in_keys, strict=False)
+        # Only the episode-start flag may be missing (no InitTracker: no episode starts here); a
+        # missing recurrent state would silently restart the identifier from zeros.
+        missing = [
+            key
+            for key in identifier.in_keys
+            if key != K.IS_INIT and unravel_key(key) not in inputs.keys(True)
+        ]
+        if missing:
+            raise KeyError(
+                f"IdentificationReward: the rollout's 'next' lacks the identifier's inputs "
+                f"{missing} (its recurrent state comes from the identifier's step in the "
+                "collector, e.g. a TensorDictPrimer of identifier.make_tensordict_primer() and the "
+                "identifier run on each step)"
+            )
         if K.IS_INIT not in inputs.keys():
             inputs.set(
                 K.IS_INIT,

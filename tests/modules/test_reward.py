@@ -155,3 +155,24 @@ def test_reward_writes_the_estimates_under_the_identifiers_keys(env_factory, siz
     assert ("next", *K.PRED_JOINT) not in b.keys(True)
     torch.testing.assert_close(b["next", "est", "joint"], a["next", *K.PRED_JOINT])
     torch.testing.assert_close(b["next", K.ID_REWARD], a["next", K.ID_REWARD])
+
+
+def test_reward_without_the_identifiers_recurrent_state_is_a_clear_error(env_factory, sizes):
+    """A rollout whose "next" lacks the identifier's recurrent state (a collector that never ran
+    the identifier) raises, naming the key, instead of restarting the GRU from zeros; without
+    the episode-start flag alone (no InitTracker) it still scores."""
+    torch.manual_seed(0)
+    identifier = make_identifier(**sizes["identifier"])
+    env = env_factory(identifier.make_tensordict_primer(), episode_len=3)
+    policy = TensorDictSequential(identifier, make_urma_actor(**sizes["actor"]))
+    with torch.no_grad():
+        rollout = env.rollout(4, policy, break_when_any_done=False)
+    hidden = list(identifier.make_tensordict_primer().primers.keys(True, True))
+    assert hidden and set(hidden) <= set(identifier.in_keys)
+    without_state = rollout.clone()
+    without_state.get("next").exclude(*hidden, inplace=True)
+    with pytest.raises(KeyError, match="lacks the identifier's inputs"):
+        IdentificationReward(identifier)(without_state)
+    without_flag = rollout.clone()
+    without_flag.get("next").exclude(K.IS_INIT, inplace=True)
+    IdentificationReward(identifier)(without_flag)

@@ -11,7 +11,7 @@ import pytest
 import torch
 from tensordict import TensorDictBase
 
-from activeid import keys
+from activeid import keys, training
 from activeid.config import load_cfg
 from activeid.training import ActiveIdTrainer
 
@@ -152,3 +152,23 @@ def test_ppo_settings_reach_the_loss(make_trainer: Callable[..., ActiveIdTrainer
     assert float(trainer.ppo_loss.clip_epsilon) == pytest.approx(0.3)
     assert trainer.ppo_loss.normalize_advantage is False
     assert make_trainer().ppo_loss.normalize_advantage is True
+
+
+def test_steps_per_s_counts_the_whole_iteration(
+    make_trainer: Callable[..., ActiveIdTrainer], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The logged ``steps_per_s`` divides the iteration's frames by all of its time: the work
+    between collection and the update (r_id, the per-robot errors) counts too. The trainer's
+    clock is one that only the errors' pass moves (by 100 s)."""
+    trainer = make_trainer()
+    clock = [0.0]
+    monkeypatch.setattr(training.time, "perf_counter", lambda: clock[0])
+    errors = trainer.robot_errors
+
+    def slow_errors(batch: TensorDictBase) -> dict[str, float]:
+        clock[0] += 100.0
+        return errors(batch)
+
+    monkeypatch.setattr(trainer, "robot_errors", slow_errors)
+    metrics = trainer.iteration_step()
+    assert metrics["steps_per_s"] == pytest.approx(trainer.frames_per_iteration / 100.0)
