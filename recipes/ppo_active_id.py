@@ -123,11 +123,15 @@ class _FolderClaim:
 def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim | None]:
     """``cfg`` with ``logger.exp_name`` moved to the next free name (``<name>_1``, ...) if its
     run folder already holds files, so that a new run never overwrites another's checkpoint and
-    appends to its logs, and the claim on the folder it got (None with ``checkpoint_path``).
-    The folder is taken by creating its ``config.yaml`` exclusively: runs started at the same
-    time with the same name (a seed sweep) get different folders."""
-    if cfg.checkpoint_path:
-        return cfg, None
+    appends to its logs, and the claim on the folder it got. The folder is taken by creating its
+    ``config.yaml`` exclusively: runs started at the same time with the same name (a seed sweep)
+    get different folders. A ``checkpoint_path`` that already holds a file is refused
+    (:class:`ConfigError`): a new run would overwrite that checkpoint; ``resume=`` continues it."""
+    if cfg.checkpoint_path and Path(cfg.checkpoint_path).exists():
+        raise ConfigError(
+            f"checkpoint_path={cfg.checkpoint_path} already exists and a new run would overwrite "
+            f"it: continue that run with resume={cfg.checkpoint_path}, or choose another path"
+        )
     root, name = Path(cfg.logger.log_dir), cfg.logger.exp_name
     for k in itertools.count():
         free = name if k == 0 else f"{name}_{k}"

@@ -111,8 +111,15 @@ def test_runs_started_at_once_take_different_folders(recipe: ModuleType, tmp_pat
     assert (tmp_path / "new" / "logs" / "run" / "config.yaml").exists()
     claim.release()
     assert not (tmp_path / "new").exists()
+    # A run with its own checkpoint path still logs into a folder of its own; a path that holds
+    # a file (another run's checkpoint) is refused.
     with_path = OmegaConf.merge(cfg, {"checkpoint_path": str(tmp_path / "c.pt")})
-    assert recipe._in_a_fresh_folder(with_path) == (with_path, None)
+    named, claim = recipe._in_a_fresh_folder(with_path)
+    assert named.logger.exp_name == "run" and (root / "run" / "config.yaml").exists()
+    claim.release()
+    (tmp_path / "c.pt").write_bytes(b"another run's checkpoint")
+    with pytest.raises(recipe.ConfigError, match="already exists"):
+        recipe._in_a_fresh_folder(with_path)
 
 
 def test_plot_run_draws_the_curves_and_writes_one_table(
