@@ -86,6 +86,10 @@ def make_env_from_cfg(
     )
 
 
+#: Adam's options that say how it runs, not what it computes: a resumed run keeps its own.
+_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")
+
+
 def chirp_phase(t: torch.Tensor, base_hz: float, duration_s: float) -> torch.Tensor:
     """Phase (rad) at times ``t`` (s) of the ``sine`` baseline's chirp, whose frequency sweeps
     linearly from 0.2 to 2 x ``base_hz`` over ``duration_s``: the integral of
@@ -871,13 +875,23 @@ class ActiveIdTrainer:
         self.identifier.load_state_dict(state["identifier"])
         if networks_only:
             return
-        lr = [g["lr"] for g in self.optimizer.param_groups]
+        own_groups = [dict(g) for g in self.optimizer.param_groups]
         self.optimizer.load_state_dict(state["optimizer"])
-        # The learning rate keeps this run's form whatever the checkpoint's: the tensor that a
-        # captured update reads, or a float.
-        for group, own in zip(self.optimizer.param_groups, lr, strict=True):
+        # The learning rate and the implementation flags keep this run's form whatever the
+        # checkpoint's (load_state_dict takes the saved groups' flags): the lr tensor that a
+        # captured update reads, or a float; capturable (a graphed update needs it) and fused.
+        for group, own in zip(self.optimizer.param_groups, own_groups, strict=True):
             value = float(group["lr"])
-            group["lr"] = own.fill_(value) if isinstance(own, torch.Tensor) else value
+            group["lr"] = own["lr"].fill_(value) if isinstance(own["lr"], torch.Tensor) else value
+            for flag in _OPTIMIZER_FLAGS:
+                if flag in own:
+                    group[flag] = own[flag]
+            on_device = group.get("capturable") or group.get("fused")
+            for param in group["params"]:
+                step = self.optimizer.state.get(param, {}).get("step")
+                if isinstance(step, torch.Tensor):  # where Adam keeps it for these flags
+                    device = param.device if on_device else "cpu"
+                    self.optimizer.state[param]["step"] = step.to(device, torch.float32)
         self.iteration, self.frames = int(state["iteration"]), int(state["frames"])
         # Checkpoints from before multi-process training hold one rank's part at the top level.
         legacy = ("torch_rng", "cuda_rng", "env", "carry")

@@ -171,18 +171,26 @@ def test_update_settings_are_validated(items: list[str], message: str) -> None:
     load_cfg(CONFIG, ["update_cudagraph=true", "identifier.recurrent_backend=scan"])
 
 
-def test_learning_rate_keeps_the_resuming_runs_form() -> None:
+def test_learning_rate_and_adam_flags_keep_the_resuming_runs_form() -> None:
     """A captured update (update_cudagraph) reads the learning rate from a tensor that must stay
-    the same object; an eager run keeps a float. Loading either kind of checkpoint keeps the
-    resuming run's form and takes the checkpoint's value, and annealing writes into the tensor."""
+    the same object, and needs a capturable Adam; an eager run keeps a float. Loading either kind
+    of checkpoint keeps the resuming run's form (lr tensor, capturable and fused flags: Adam's
+    load_state_dict would take the checkpoint's) and takes the checkpoint's value, and annealing
+    writes into the tensor."""
     cfg = load_cfg(CONFIG, [*TINY, "logger.backend=''"])
     graph_like, eager = ActiveIdTrainer(cfg), ActiveIdTrainer(cfg)
     lr_tensor = torch.tensor(1e-3)
     for group in graph_like.optimizer.param_groups:  # what the CUDA constructor sets up
-        group["lr"] = lr_tensor
+        group.update(lr=lr_tensor, capturable=True, fused=True)
+    for param in eager.params:
+        param.grad = torch.zeros_like(param)
+    eager.optimizer.step()  # Adam's per-parameter state, step counts included
     eager._set_lr(2e-4)
     graph_like.load_state_dict(eager.state_dict())
     assert all(g["lr"] is lr_tensor for g in graph_like.optimizer.param_groups)
+    assert all(g["capturable"] and g["fused"] for g in graph_like.optimizer.param_groups)
+    steps = [graph_like.optimizer.state[p]["step"] for p in graph_like.params]
+    assert all(s.dtype == torch.float32 and float(s) == 1.0 for s in steps)
     assert float(lr_tensor) == pytest.approx(2e-4)
     graph_like._set_lr(5e-5)
     assert graph_like.optimizer.param_groups[0]["lr"] is lr_tensor
@@ -190,6 +198,7 @@ def test_learning_rate_keeps_the_resuming_runs_form() -> None:
     eager.load_state_dict(graph_like.state_dict())
     lr = eager.optimizer.param_groups[0]["lr"]
     assert isinstance(lr, float) and lr == pytest.approx(5e-5)
+    assert not any(g["capturable"] or g["fused"] for g in eager.optimizer.param_groups)
 
 
 def test_failed_update_capture_falls_back_to_the_eager_step() -> None:
