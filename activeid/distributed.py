@@ -121,8 +121,10 @@ def local_num_envs(total: int, num_robots: int) -> int:
     """Envs of this rank: ``total / world_size``.
 
     Raises:
-        ConfigError: ``total`` is not divisible by the world size, or a rank would hold fewer envs
-            than there are robots (every rank runs every robot).
+        ConfigError: ``total`` is not divisible by the world size, a rank would hold fewer envs
+            than there are robots (every rank runs every robot), or the ranks' splits of their
+            envs among the robots would add up to another mix than one process's split of
+            ``total`` (``env.num_envs`` must mean the same at any process count).
     """
     world = world_size()
     if total % world:
@@ -135,7 +137,18 @@ def local_num_envs(total: int, num_robots: int) -> int:
             f"env.num_envs={total} over {world} processes leaves {total // world} envs per "
             f"process, fewer than the {num_robots} robots"
         )
-    return total // world
+    from activeid.envs.legged_env import robot_split
+
+    local = total // world
+    one_process, per_rank = robot_split(total, num_robots), robot_split(local, num_robots)
+    if [world * n for n in per_rank] != one_process:
+        raise ConfigError(
+            f"env.num_envs={total} over {world} processes gives each {local} envs, split "
+            f"{per_rank} among the robots: {[world * n for n in per_rank]} in all, not the "
+            f"{one_process} of one process; make env.num_envs / {world} a multiple of "
+            f"{num_robots}"
+        )
+    return local
 
 
 # ---------------------------------------------------------------------------- set-up and teardown

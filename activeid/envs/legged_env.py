@@ -55,6 +55,12 @@ from activeid.robots.model import RobotModel, load_robot_model
 from activeid.tensors import foreach_clone, masked_write, where_rows
 
 
+def robot_split(num_envs: int, num_robots: int) -> list[int]:
+    """Envs per robot when :class:`LeggedEnv` splits ``num_envs`` among ``num_robots`` robots: as
+    equal as possible, the first robots taking one more (rows in that order)."""
+    return [num_envs // num_robots + (k < num_envs % num_robots) for k in range(num_robots)]
+
+
 @dataclass
 class EnvOptions:
     """The env's scalar options (the recipe's ``env`` section is this dataclass).
@@ -277,10 +283,7 @@ class LeggedEnv(EnvBase):
         self.num_envs = cfg.num_envs
         self.backend_name = backend
         backend_cls = get_backend(backend)
-        counts = [
-            cfg.num_envs // len(robots) + (1 if k < cfg.num_envs % len(robots) else 0)
-            for k in range(len(robots))
-        ]
+        counts = robot_split(cfg.num_envs, len(robots))
         self.blocks: list[_RobotBlock] = []
         start = 0
         for name, count in zip(robots, counts, strict=True):

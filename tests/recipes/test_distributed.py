@@ -239,6 +239,20 @@ def test_only_rank_zero_is_main_before_the_process_group_exists(monkeypatch) -> 
     assert distributed.is_main()
 
 
+def test_the_robot_mix_is_the_same_at_any_process_count(monkeypatch) -> None:
+    """env.num_envs over several processes must split among the robots as one process splits it:
+    10 envs of 2 robots on 2 processes (5 each: 3 + 2, so 6 + 4 in all) is refused, naming the
+    fix; 8 (4 each: 2 + 2) is 4 per process; one process takes an uneven split as it comes."""
+    from activeid import distributed
+    from activeid.config import ConfigError
+
+    assert distributed.local_num_envs(10, 4) == 10
+    monkeypatch.setattr(distributed, "world_size", lambda: 2)
+    assert distributed.local_num_envs(8, 2) == 4
+    with pytest.raises(ConfigError, match=r"\[6, 4\] in all, not the \[5, 5\].*multiple of 2"):
+        distributed.local_num_envs(10, 2)
+
+
 if __name__ == "__main__":  # a rank of the torchrun launched by the ``ranks`` fixture
     torch.set_num_threads(1)
     _worker(Path(sys.argv[1]))
