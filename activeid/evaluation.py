@@ -7,7 +7,9 @@ ends when its first episode does (a fall ends it early; the last estimate counts
 
 Methods:
 
-* ``active``: the trained policy and identifier from the checkpoint;
+* ``active``: the trained policy and identifier from the checkpoint; the policy's actions are
+  sampled from its action distribution, as in training (the data its identifier learned
+  from), not its mean;
 * ``hold``: hold the nominal pose (a = 0);
 * ``random``: uniform random actions in [-1, 1];
 * ``sine``: a per-joint chirp excitation (0.5 amplitude, random phases, frequency sweeping linearly
@@ -177,6 +179,12 @@ def write_report(
             "identifier training iterations: "
             + ", ".join(f"{m} {n}" for m, n in iterations.items())
         )
+        if len(set(iterations.values())) > 1:
+            lines.append(
+                "note: the identifiers trained for different numbers of iterations, so the "
+                "errors compare budgets as well as behaviours (eval.baseline_iterations=0 gives "
+                "every baseline the evaluated run's)"
+            )
         lines.append(
             "final identification error (mean absolute, physical units), held-out embodiments"
         )

@@ -39,4 +39,7 @@ checkpoint:
   every: 50
 eval:
   num_embodiments: 64
+  # Each passive baseline's identifier trains this many iterations, a budget bounded for cost
+  # (the active run's ~3,800 would collect as many frames again per baseline); the report notes
+  # the unequal budgets. 0 gives the baselines the active run's.
   baseline_iterations: 50

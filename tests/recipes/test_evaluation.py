@@ -53,6 +53,18 @@ def test_final_errors_are_read_at_each_envs_last_step_of_its_first_episode() -> 
     assert r.per_robot_over_time()["go2"]["mass"].tolist() == [1.0, 2.0, 0.0, 0.0]
 
 
+@pytest.mark.parametrize("hold_iterations", [50, 3814])
+def test_report_says_when_the_identifiers_budgets_differ(
+    tmp_path: Path, hold_iterations: int
+) -> None:
+    """The table's header gives each identifier's iterations, and a note where they differ (the
+    paper-scale overlay trains the baselines' identifiers 50 iterations against thousands)."""
+    results = [_result("active"), _result("hold")]
+    table = write_report(results, tmp_path, {"active": 3814, "hold": hold_iterations})
+    assert f"active 3814, hold {hold_iterations}" in table
+    assert ("different numbers of iterations" in table) == (hold_iterations != 3814)
+
+
 def test_report_columns_follow_the_methods(tmp_path: Path) -> None:
     write_report([_result("active", 1.0), _result("hold", 10.0)], tmp_path)
     with (tmp_path / "final_errors.csv").open() as f:
