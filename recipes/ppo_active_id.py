@@ -15,7 +15,8 @@ in activeid/config.py. Writes to logger.log_dir/logger.exp_name: the effective c
 TensorBoard) scalars and checkpoints (atomic; also on SIGINT/SIGTERM). A new run never writes into
 a folder that holds another run: it takes the next free name (exp_name_1, exp_name_2, ...).
 resume=PATH continues the checkpoint's run with the checkpoint's configuration; key=value items
-change it (e.g. collector.total_frames=... to train longer).
+change it (e.g. collector.total_frames=... to train longer; the annealed learning rate then
+follows the longer schedule, so it rises to that schedule's value at the current iteration).
 """
 
 from __future__ import annotations
