@@ -28,9 +28,11 @@ after each backward (before clipping), the metrics are reduced before they are r
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 import warnings
+import weakref
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -88,6 +90,16 @@ def make_env_from_cfg(
 
 #: Adam's options that say how it runs, not what it computes: a resumed run keeps its own.
 _OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")
+
+
+def release_memory(device: str | torch.device) -> None:
+    """Free what trainers and envs that are no longer referenced still hold: their CUDA graphs
+    and the callbacks those capture refer back to them, so only the cycle collector frees them
+    (call it between trainers built one after another: benchmark rows, evaluated methods),
+    then hand torch's cached CUDA blocks back to the device."""
+    gc.collect()
+    if torch.device(device).type == "cuda":
+        torch.cuda.empty_cache()
 
 
 def chirp_phase(t: torch.Tensor, base_hz: float, duration_s: float) -> torch.Tensor:
@@ -425,7 +437,15 @@ class ActiveIdTrainer:
             log_explained_variance=False,
         )
         self._critic_values: list[torch.Tensor] | None = None  # a list while the PPO loss runs
-        self.ppo_loss.critic_network.register_forward_hook(self._keep_critic_value)
+        # Through a weak reference: a bound method would keep the trainer alive in a cycle.
+        owner = weakref.ref(self)
+
+        def keep_critic_value(module: Any, args: Any, output: TensorDictBase) -> None:
+            trainer = owner()
+            if trainer is not None:
+                trainer._keep_critic_value(module, args, output)
+
+        self.ppo_loss.critic_network.register_forward_hook(keep_critic_value)
         # Values come from values() (chunked critic passes), so GAE runs without a network.
         self.gae = GAE(
             gamma=cfg.loss.gamma, lmbda=cfg.loss.lmbda, value_network=None, average_gae=False
@@ -796,6 +816,10 @@ class ActiveIdTrainer:
         t0 = time.perf_counter()
         self.base_env.refresh_pools()
         batch = self.collect(self.cfg.collector.rollout_steps)
+        if self.device.type == "cuda":
+            # The rollout makes no host synchronization of its own: without this one,
+            # collect_steps_per_s would time how fast the host queues the work, not the GPU.
+            torch.cuda.synchronize(self.device)
         t_collect = time.perf_counter() - t0
         self.reward(batch)
         errors = self.robot_errors(batch)

@@ -10,9 +10,9 @@ decimation, graph replay on CUDA). Prints a markdown table, the card's name, pea
 (torch's, over the timed iterations: the warm-up's graph captures and the instrumented pass are
 left out), the memory held after each timed iteration (on CUDA; "growth" is the last minus the
 first, which a long ``--iterations`` run should keep at ~0), and the rollout's steps/s in the
-un-instrumented pass (env and inference, without the instrumented pass's synchronizations: what
-asynchronous work gains shows there), what the instrumented pass's rollout holds per frame (its
-largest entries), and one line per configuration:
+un-instrumented pass (env and inference up to one synchronization at the rollout's end, without
+the instrumented pass's per-piece ones: what asynchronous work gains shows there), what the
+instrumented pass's rollout holds per frame (its largest entries), and one line per configuration:
 
     summary: card=<gpu name without spaces> envs=<N> \
 end_to_end_steps_per_s=<x> env_over_physics=<ratio>
@@ -28,7 +28,6 @@ before the failed allocation (and ``out_of_memory=1`` in its summary line); the 
 from __future__ import annotations
 
 import argparse
-import gc
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -39,7 +38,7 @@ from timing import RECIPE_CONFIG, card_name, print_profile, sync
 
 from activeid.actuation import joint_targets
 from activeid.config import load_cfg
-from activeid.training import ActiveIdTrainer
+from activeid.training import ActiveIdTrainer, release_memory
 
 
 class _Timer:
@@ -275,13 +274,12 @@ def main(argv: Sequence[str] | None = None) -> None:
                 raise
             r = out_of_memory_row(n, torch.device(device), error)
         rows.append(r)
-        if "out_of_memory" in r:
-            # A row saying so, and the next count still runs. Freed here, not in the except
-            # block: while it is handled, the exception's traceback keeps the trainer alive.
+        # The trainer just measured, out of memory or not, must not weigh on the next count's
+        # peak. Freed here, not in the except block: while an exception is handled, its
+        # traceback keeps the trainer alive.
+        release_memory(device)
+        if "out_of_memory" in r:  # a row saying so, and the next count still runs
             print(f"  envs={n}: out of memory ({r['out_of_memory']})", flush=True)
-            gc.collect()
-            if torch.device(device).type == "cuda":
-                torch.cuda.empty_cache()
             continue
         print(f"  envs={n}: end-to-end {r['end_to_end']:,.0f} steps/s", flush=True)
     print(

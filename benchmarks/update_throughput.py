@@ -41,7 +41,13 @@ from timing import RECIPE_CONFIG, card_name, print_profile, sync
 
 from activeid.config import load_cfg
 from activeid.modules.batching import joint_groups
-from activeid.training import ActiveIdTrainer, make_env_from_cfg, robot_minibatches, select_rows
+from activeid.training import (
+    ActiveIdTrainer,
+    make_env_from_cfg,
+    release_memory,
+    robot_minibatches,
+    select_rows,
+)
 
 #: Variants name every option they rely on, so that they mean the same whatever the recipe's
 #: defaults (``backend=warp`` itself turns on the graph step with the scan GRU).
@@ -232,6 +238,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 f"{c['saved_bytes'] / 1e9:.2f} GB saved"
             )
     del collector
+    release_memory(device)
     rows = []
     for variant in args.variants:
         items = variant.split()
@@ -240,6 +247,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             r = time_variant(base + items, env, minibatches, args.warmup, args.profile)
         except Exception as err:  # a variant this machine cannot run (e.g. no triton)
             print(f"  variant {variant or 'recipe defaults'!r} failed: {type(err).__name__}: {err}")
+            r = None
+        release_memory(device)  # the variant's trainer, before the next one is built
+        if r is None:
             continue
         rows.append((variant or "recipe defaults", r))
         print(f"  {variant or 'recipe defaults'}: {r['wall_ms']:.1f} ms per minibatch", flush=True)

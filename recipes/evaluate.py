@@ -17,7 +17,7 @@ from pathlib import Path
 from activeid.checkpoint import load_checkpoint
 from activeid.config import ConfigError, saved_cfg
 from activeid.evaluation import METHODS, evaluate_method, train_baseline, write_figure, write_report
-from activeid.training import ActiveIdTrainer
+from activeid.training import ActiveIdTrainer, release_memory
 
 
 def main(argv: list[str]) -> int:
@@ -71,6 +71,8 @@ def main(argv: list[str]) -> int:
             )
             trainer = train_baseline(cfg, method, progress=True)
         results.append(evaluate_method(trainer, cfg, method))
+        del trainer
+        release_memory(cfg.device)  # its envs and graphs, before the next method's are built
         print(f"evaluated {method}")
     table = write_report(results, out, budget)
     print(table, flush=True)

@@ -124,7 +124,10 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     split) item train_4096 330 70 $tt --profile ;;
     base) item train_4096_base 150 7 $tt ;;
     eager) item train_4096_eager 150 7 $tt $EAGER ;;
-    update) eval "item update_4096 ${UPDATE_TIMEOUT:-450} 60 python3 benchmarks/update_throughput.py ${VARIANTS:+--variants $VARIANTS}" ;;
+    update)  # VARIANTS: shell words, one per variant (quoted; newlines between them are fine)
+      eval "variants=(${VARIANTS:-})"
+      item update_4096 "${UPDATE_TIMEOUT:-450}" 60 python3 benchmarks/update_throughput.py \
+        ${variants[@]+--variants "${variants[@]}"} ;;
     fast) item train_fast "${FAST_TIMEOUT:-450}" 30 $tt --num-envs ${FAST_ENVS:-4096 8192 16384} --minibatch-envs 256 $FAST ;;
     memory) item train_8192_16384 "${MEMORY_TIMEOUT:-400}" 24 $tt --num-envs ${MEMORY_ENVS:-8192 16384} --minibatch-envs 256 ${EXTRA:-} ;;
     uprofile) item update_profile "${UPROFILE_TIMEOUT:-200}" 45 python3 benchmarks/update_throughput.py --variants "update_cudagraph=false identifier.recurrent_backend=scan" --steps 4 --warmup 3 --profile ;;

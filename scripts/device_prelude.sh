@@ -20,20 +20,27 @@ if ls .warp_cache/inductor_cache.tgz.* >/dev/null 2>&1; then
       && echo "inductor cache restored"
   fi
 fi
-export PYTHONWARNINGS=ignore
+# Warnings off, but those saying that a CUDA graph capture or a torch.compile failed and the work
+# runs eagerly: a "graphed" row must not silently be eager numbers (later entries take precedence).
+export PYTHONWARNINGS="ignore,default:CUDA-graph capture,default:CUDA graph capture,default:torch.compile of,default:warp's CUDA mempool"
+export PYTHONUNBUFFERED=1  # a command cut at its limit still leaves what it printed
+ulimit -c 0  # a command stopped with SIGABRT writes no core file
 # Python dumps every thread's stack on SIGABRT: `item` stops a command that runs past its limit
 # with SIGABRT, so a cut-short log ends with where it was (compiling, autotuning, waiting...).
 export PYTHONFAULTHANDLER=1
-quiet() { grep -v "^Module \|^Warp \|^   \|\[tensordict\]\[INFO\]" ; }
-# item NAME LIMIT_S LINES CMD...: run CMD (its output, quiet, last LINES lines, into $O/NAME.txt)
-# for at most LIMIT_S seconds; append "NAME rc=.. seconds=.. warp_modules_cached=.. warp_modules_compiled=.."
-# (warp's module loads on CUDA: from the restored kernel cache, or compiled there) to $O/timeline.txt.
+quiet() { grep --line-buffered -v "^Module \|^Warp \|^   \|\[tensordict\]\[INFO\]" ; }
+# item NAME LIMIT_S LINES CMD...: run CMD for at most LIMIT_S seconds (SIGABRT, then SIGKILL 20 s
+# later), its output, quiet, streamed into $O/NAME.txt (so that a call cut short keeps what the item
+# printed) and cut to its last LINES lines when it ends; append "NAME rc=.. seconds=..
+# warp_modules_cached=.. warp_modules_compiled=.." (warp's module loads on CUDA: from the restored
+# kernel cache, or compiled there) to $O/timeline.txt.
 item() {
   local name=$1 limit=$2 lines=$3 start rc
   shift 3
   start=$(date +%s)
-  timeout -s ABRT "$limit" "$@" 2>&1 | tee "/tmp/$name.log" | quiet | tail -n "$lines" > "$O/$name.txt"
+  timeout -k 20 -s ABRT "$limit" "$@" 2>&1 | tee "/tmp/$name.log" | quiet > "$O/$name.txt"
   rc=${PIPESTATUS[0]}
+  tail -n "$lines" "$O/$name.txt" > "/tmp/$name.tail" && mv "/tmp/$name.tail" "$O/$name.txt"
   echo "$name rc=$rc seconds=$(( $(date +%s) - start )) limit=$limit" \
     "warp_modules_cached=$(grep -c "on device 'cuda.*(cached)" "/tmp/$name.log")" \
     "warp_modules_compiled=$(grep -c "on device 'cuda.*(compiled)" "/tmp/$name.log")" >> "$O/timeline.txt"

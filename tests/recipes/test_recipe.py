@@ -3,6 +3,7 @@ trainer's rollout buffer."""
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -629,3 +630,22 @@ def test_env_rejects_out_of_range_options() -> None:
 def test_schema_defaults_alone_are_a_valid_configuration() -> None:
     cfg = load_cfg(None)
     assert cfg.loss.num_minibatches <= cfg.env.num_envs
+
+
+def test_a_trainer_is_freed_when_its_last_reference_goes() -> None:
+    """With the cycle collector off, dropping a CPU trainer after an iteration frees it and its
+    env (the critic's value hook holds the trainer weakly): trainers built one after another (an
+    evaluation's methods) do not pile up their envs."""
+    import gc
+    import weakref
+
+    trainer = ActiveIdTrainer(load_cfg(CONFIG, [*TINY, "logger.backend=''"]))
+    metrics = trainer.iteration_step()
+    assert math.isfinite(metrics["explained_variance"])  # the hook still does its work
+    refs = weakref.ref(trainer), weakref.ref(trainer.base_env)
+    gc.disable()
+    try:
+        del trainer
+        assert [r() is None for r in refs] == [True, True]
+    finally:
+        gc.enable()
