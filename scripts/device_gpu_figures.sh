@@ -89,7 +89,11 @@
 # network's gradient clip its own: three norm reductions in the captured update step instead of one), nor the
 # twenty-third (11 refused starts, 23:59 to 02:13 UTC; tests only, no change to what runs on the GPU), nor the
 # twenty-fourth (02:30 to 04:48 UTC; the warp backend now writes through write_model_fields: run `tests` first),
-# nor the twenty-fifth (17 calls, 05:00 to 07:28 UTC; env_throughput gained a host-side TorchRL-bound column).
+# nor the twenty-fifth (17 calls, 05:00 to 07:28 UTC; env_throughput gained a host-side TorchRL-bound column), nor
+# the twenty-sixth (07:41 UTC on). Since the twenty-sixth: items stream their output into $OUT (a call cut at its
+# limit keeps what ran), failed CUDA-graph captures and compiles warn in the item files, the update item takes
+# VARIANTS as quoted words (before, only the first of several ran), benchmark rows free the previous trainer first
+# (it inflated the next row's peak), and CPU-backend resets observe zero torque (warp already did): run `tests` first.
 # Since the twentieth session the rollout holds ~30 % less per frame (no physical
 # targets) and an env count that does not fit prints an out-of-memory row instead of ending the item; since the
 # twenty-first, the GRU state is stored once (6.2 -> 5.2 KB per frame), scoring a rollout (r_id, per-robot errors,
@@ -99,10 +103,11 @@
 # runs 4096 envs for 15 timed iterations, so it also gives the end-to-end rate and the peak with the new measure and
 # replaces `base` there; with ~450 s left at the start, GROWTH_ITERS=3 growth alone fits). With the precompiled
 # cache carried, `warm` is no longer needed first:
-#   0. MEMORY_ENVS=16384 MEMORY_TIMEOUT=250 bash scripts/device_gpu_figures.sh memory growth   (~150 s + ~230 s)
+#   0. MEMORY_ENVS=16384 MEMORY_TIMEOUT=250 bash scripts/device_gpu_figures.sh tests memory growth   (TESTS_TIMEOUT=150)
 #      (growth was never measured: the earlier rows ran one timed iteration, whose growth column was 0 by construction)
-#   1. bash scripts/device_gpu_figures.sh base train_graph_step train_compile
-#      (four robots: graph_step now overlaps the robots' physics between its two graphs; base on the same machine)
+#   1. bash scripts/device_gpu_figures.sh base train_graph_step, then train_compile in the next call (together
+#      their limits, 540 s, leave no room in one call); four robots: graph_step now overlaps the robots' physics
+#      between its two graphs; base on the same machine
 #   2. COMPILE_ROBOTS=go2 COMPILE_FLAGS="--repeats 3 --steps 100" bash scripts/device_gpu_figures.sh compile
 #      (go2's 0.90 with repeats), then, in the next call, envfull (8192 and 16384 worlds; anymal_c t1 after)
 #   3. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan"
