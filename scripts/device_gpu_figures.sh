@@ -103,7 +103,8 @@
 # runs 4096 envs for 15 timed iterations, so it also gives the end-to-end rate and the peak with the new measure and
 # replaces `base` there; with ~450 s left at the start, GROWTH_ITERS=3 growth alone fits). With the precompiled
 # cache carried, `warm` is no longer needed first:
-#   0. MEMORY_ENVS=16384 MEMORY_TIMEOUT=250 bash scripts/device_gpu_figures.sh tests memory growth   (TESTS_TIMEOUT=150)
+#   0. TESTS_TIMEOUT=150 MEMORY_ENVS=16384 MEMORY_TIMEOUT=250 bash scripts/device_gpu_figures.sh tests memory
+#      (~400 s: with a start's ~300 s, what ~700 s of budget allows), then GROWTH_ITERS=8 GROWTH_TIMEOUT=170 growth
 #      (growth was never measured: the earlier rows ran one timed iteration, whose growth column was 0 by construction)
 #   1. bash scripts/device_gpu_figures.sh base train_graph_step, then train_compile in the next call (together
 #      their limits, 540 s, leave no room in one call); four robots: graph_step now overlaps the robots' physics
