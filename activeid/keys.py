@@ -25,7 +25,8 @@ from __future__ import annotations
 OBS = "obs"
 JOINT_STATE = (OBS, "joint_state")
 """``(N, J, Sj)`` float: per joint ``[q - q_nom, qd, previous action, applied torque]``, scaled
-(see :mod:`activeid.envs.observations`); zero at padded joints."""
+(see :mod:`activeid.envs.observations`; ``q_nom`` is the robot's nominal joint position, not the
+sampled embodiment's); zero at padded joints."""
 GENERAL_STATE = (OBS, "general_state")
 """``(N, So)`` float: trunk angular velocity (trunk frame) and projected gravity, scaled."""
 JOINT_MASK = (OBS, "joint_mask")

@@ -378,6 +378,9 @@ class LeggedEnv(EnvBase):
         self.action_scale = torch.ones(n, dtype=f32, device=dev)
         self.max_torque = torch.ones(n, j, dtype=f32, device=dev)
         self.max_velocity = torch.ones(n, j, dtype=f32, device=dev)
+        # The nominal robot's joint positions and torque limits: the observation's references
+        # (the sampled ones above drive the actuation; they are identification targets).
+        self.nominal_q_nominal = torch.zeros(n, j, dtype=f32, device=dev)
         self.nominal_max_torque = torch.ones(n, j, dtype=f32, device=dev)
         self.spawn_height = torch.ones(n, dtype=f32, device=dev)
         self.prev_action = torch.zeros(n, j, dtype=f32, device=dev)
@@ -385,6 +388,7 @@ class LeggedEnv(EnvBase):
         self.step_count = torch.zeros(n, 1, dtype=torch.int64, device=dev)
         for b in self.blocks:
             jr = b.model.num_joints
+            self.nominal_q_nominal[b.rows, :jr] = b.model.nominal["home"].to(dev, f32)
             self.nominal_max_torque[b.rows, :jr] = b.model.nominal["max_torque"].to(dev, f32)
         # Per-env fall thresholds of each env's robot.
         self.min_height_fraction = torch.zeros(n, dtype=f32, device=dev)
@@ -1122,7 +1126,9 @@ class LeggedEnv(EnvBase):
         for the next step's torque limits."""
         root, root_vel, q, qd, tau = self._split_state(full_state)
         torch.nan_to_num(qd, nan=0.0, posinf=0.0, neginf=0.0, out=self._last_qd)
-        js = joint_state(q, qd, tau, self.q_nominal, self.prev_action, self.nominal_max_torque)
+        js = joint_state(
+            q, qd, tau, self.nominal_q_nominal, self.prev_action, self.nominal_max_torque
+        )
         gs = general_state(root, root_vel)
         js = torch.where(self.joint_mask[..., None], js, torch.zeros_like(js))
         js = torch.nan_to_num(js, nan=0.0, posinf=0.0, neginf=0.0).clamp(-10.0, 10.0)

@@ -1,9 +1,12 @@
 """Observation terms of :class:`~activeid.envs.legged_env.LeggedEnv`: pure functions of state.
 
 Scales are fixed (no running normalization), chosen so that typical values are O(1):
-joint position error in rad, joint velocity / 10 rad/s, applied torque / the joint's *nominal*
-torque limit (a weaker true motor saturates below 1, which is what makes the limit
-identifiable), trunk angular velocity / 5 rad/s, projected gravity (unit vector).
+joint position relative to the robot's *nominal* joint position in rad, joint velocity / 10 rad/s,
+applied torque / the joint's *nominal* torque limit (a weaker true motor saturates below 1, which
+is what makes the limit identifiable), trunk angular velocity / 5 rad/s, projected gravity (unit
+vector). Every term is computable on the real robot: from its sensors and its nominal description,
+never from the sampled embodiment's parameters, which are what the identifier must find (the
+sampled nominal position moves where the PD law pulls, so it shows in the joint positions).
 """
 
 from __future__ import annotations
@@ -43,7 +46,9 @@ def joint_state(
     prev_action: torch.Tensor,
     nominal_max_torque: torch.Tensor,
 ) -> torch.Tensor:
-    """Per-joint state ``(N, J, 4)``: ``[q - q_nom, qd / 10, previous action, tau / tau_nom]``."""
+    """Per-joint state ``(N, J, 4)``: ``[q - q_nom, qd / 10, previous action, tau / tau_nom]``,
+    with ``q_nom`` and ``tau_nom`` the robot's nominal joint positions and torque limits ``(N, J)``
+    (not the sampled embodiment's)."""
     return torch.stack(
         [q - q_nominal, qd / JOINT_VELOCITY_SCALE, prev_action, tau / nominal_max_torque], dim=-1
     )

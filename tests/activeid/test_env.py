@@ -850,6 +850,22 @@ def test_env_an_episode_starts_with_no_torque_observed(auto_reset: bool) -> None
     assert not root[keys.JOINT_STATE][0, :, 3].any() and root[keys.JOINT_STATE][1, :, 3].any()
 
 
+def test_env_joint_position_is_observed_against_the_nominal_robot() -> None:
+    """The joint-position channel is ``q`` minus the robot's nominal joint position, not the
+    sampled one (an identification target, which a real robot's observation cannot use): a reset
+    without joint noise starts at the sampled nominal pose, so the channel shows exactly the
+    sampled offset."""
+    env = _make(3)
+    td = env.reset()
+    b = env.blocks[0]
+    j = b.model.num_joints
+    sampled = td[keys.TRUE_JOINT_PHYSICAL][:, :j, JOINT_SLICES["nominal_position"]][..., 0]
+    offset = sampled - b.model.nominal["home"].float()
+    assert offset.abs().max() > 0.05  # randomized: the channel would read 0 against the sample
+    observed = td[keys.JOINT_STATE][:, :j, 0]
+    torch.testing.assert_close(observed, offset.clamp(-10.0, 10.0), rtol=0, atol=1e-5)
+
+
 @pytest.mark.parametrize("robot", ["go2", "g1"])
 def test_env_spawns_each_embodiment_just_above_the_floor(robot: str) -> None:
     """At reset, every randomized robot is clear of the floor (no contact, nothing below it)
