@@ -21,7 +21,14 @@ except for masses and inertias of links, which span orders of magnitude and are 
 log10: ``normalized = (log10(physical) - offset) / scale`` (units marked ``log10`` below).
 The constants map the default extreme randomization ranges to roughly [-1, 1], so that the
 identification MSE weighs every field alike. (The authors' URMA code uses fixed divisors in the
-same spirit, e.g. torque / 800 - 1; ours are tighter because they double as regression targets.)
+same spirit, e.g. torque / 800 - 1; ours are tighter because they double as regression targets.
+Positions, joint anchors and COMs, are trunk-frame metres over a fixed scale, not relative to
+the robot's bounding box as there: the box's dimensions are themselves a target.)
+
+The general fields are not appended to every joint row, as the authors' URMA code does: the
+policy's and identifier's joint encoders read the joint rows alone, and the general description
+enters beside the pooled joint latent (:mod:`activeid.modules.urma`); the paper's two lists are
+kept apart, as its two identification heads are.
 """
 
 from __future__ import annotations
