@@ -146,6 +146,7 @@ class GroundTruth:
         self._body_rot = quat_to_matrix(self._body_quat)
         self._iquat_rot = quat_to_matrix(robot.nominal["body_iquat"].numpy())
         self._jnt_pos = robot.nominal["jnt_pos"].numpy()
+        self._qpos0 = robot.mjmodel.qpos0[robot.qpos_adr].copy()
         axis = robot.nominal["jnt_axis"].numpy()
         self._nominal_axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
         self._hinge_body = torch.from_numpy(robot.joint_body)
@@ -226,7 +227,9 @@ class GroundTruth:
         from_params, to_se3 = pin.Inertia.FromDynamicParameters, pin.XYZQUATToSE3
         homogeneous = pin.SE3.homogeneous.fget
         hinges = range(2, model.njoints)
-        q_nom = sample.nominal_position.numpy()
+        # Pinocchio's joint placements are the model's frames at qpos0 (a hinge's ``ref``), so its
+        # angles count from there; MuJoCo's joint positions are absolute.
+        q_nom = sample.nominal_position.numpy() - self._qpos0
         q = pin.neutral(model)
         zero_v = np.zeros(model.nv)
         total_mass = np.empty((n, 1))

@@ -114,12 +114,18 @@ def embodiment_mjspec(
         joint.frictionloss = float(row["dof_frictionloss"][dof])
         joint.stiffness = [float(row["jnt_stiffness"][i]), 0.0, 0.0]
         joint.springref = float(row["qpos_spring"][adr])
+        joint.ref = float(m.qpos0[adr])  # in radians: the file's unit may have been degrees
     for geom in spec.geoms:
         i = geom.id
         geom.fromto = _UNSET6
         geom.pos, geom.quat, geom.alt.type = row["geom_pos"][i], m.geom_quat[i], _QUAT
         if geom.type not in _FILE_GEOMS:
             geom.size = row["geom_size"][i]
+    for site in spec.sites:  # orientations may have been given in degrees, as euler angles
+        site.pos, site.quat, site.alt.type = m.site_pos[site.id], m.site_quat[site.id], _QUAT
+    for camera in spec.cameras:
+        i = camera.id
+        camera.pos, camera.quat, camera.alt.type = m.cam_pos[i], m.cam_quat[i], _QUAT
     for act in spec.actuators:
         i = act.id
         act.gainprm = row["actuator_gainprm"][i]

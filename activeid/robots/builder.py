@@ -148,6 +148,16 @@ def _check_structure(spec: mujoco.MjSpec, robot: RobotSpec) -> mujoco.MjsBody:
     hinges = [j for j in spec.joints if j.type == mujoco.mjtJoint.mjJNT_HINGE]
     if not hinges:
         raise RobotModelError(f"{robot.name}: the model has no hinge joints")
+    for j in hinges:
+        body = j.parent
+        while body.name not in (robot.trunk, "world"):
+            body = body.parent
+        if body.name == "world":
+            raise RobotModelError(
+                f"{robot.name}: hinge joint {j.name!r} (body {j.parent.name!r}) is not part of the "
+                f"robot below its trunk {robot.trunk!r}; remove it or the body it moves (doors, "
+                "props and other scenery are not supported)"
+            )
     return trunk
 
 
@@ -156,7 +166,8 @@ def build_scene(robot: RobotSpec) -> mujoco.MjSpec:
 
     Raises:
         RobotModelError: When the model is malformed or unsuitable (no free trunk, ball or slide
-            joints, unknown foot geoms, missing torque limits).
+            joints, hinges outside the robot, unknown or mesh foot geoms, no primitive collider,
+            missing torque limits).
     """
     spec = robot_mjspec(robot)
     _check_structure(spec, robot)
@@ -190,12 +201,21 @@ def build_scene(robot: RobotSpec) -> mujoco.MjSpec:
             f"{robot.name}: foot geoms not found: {sorted(missing)}; "
             f"named geoms: {sorted(n for n in known if n)}"
         )
+    not_primitive = (
+        mujoco.mjtGeom.mjGEOM_MESH,
+        mujoco.mjtGeom.mjGEOM_HFIELD,
+        mujoco.mjtGeom.mjGEOM_SDF,
+    )
+    mesh_feet = sorted(g.name for g in spec.geoms if g.name in feet and g.type in not_primitive)
+    if mesh_feet:
+        raise RobotModelError(
+            f"{robot.name}: foot geoms {mesh_feet} are meshes; only primitive geoms (sphere, "
+            "capsule, ellipsoid, cylinder, box) collide here: give each foot a primitive "
+            "collision geom and name that one"
+        )
+    colliders = 0
     for g in spec.geoms:
-        if g.type in (
-            mujoco.mjtGeom.mjGEOM_MESH,
-            mujoco.mjtGeom.mjGEOM_HFIELD,
-            mujoco.mjtGeom.mjGEOM_SDF,
-        ):
+        if g.type in not_primitive:
             # Visual meshes are fine; mesh colliders are not (primitives only, for throughput).
             g.contype, g.conaffinity = 0, 0
             continue
@@ -204,6 +224,13 @@ def build_scene(robot: RobotSpec) -> mujoco.MjSpec:
             g.userdata = [1.0]
         if is_collider:
             g.contype, g.conaffinity, g.condim = 1, 0, 3
+            colliders += 1
+    if colliders == 0:
+        raise RobotModelError(
+            f"{robot.name}: no primitive collision geom is left (mesh colliders are turned off: "
+            "primitives only), so the robot would fall through the floor; add primitive "
+            "collision geoms"
+        )
 
     spec.worldbody.add_geom(
         name=FLOOR_NAME,

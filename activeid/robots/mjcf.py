@@ -45,9 +45,8 @@ def spec_from_mjcf(
     if trunk is None:
         if len(free) != 1:
             raise RobotModelError(
-                f"{path}: found {len(free)} free joints; a robot needs exactly one free-floating "
-                f"trunk (if the file holds several, pass trunk=BODY_NAME; in the recipe: "
-                f"mjcf.{path.stem}.trunk=BODY_NAME)"
+                f"{path}: found {len(free)} free joints; a robot needs exactly one, on its "
+                "free-floating trunk (free bodies beside the robot are not supported)"
             )
         trunk = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, model.jnt_bodyid[free[0]])
     hinge = [j for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
@@ -81,6 +80,13 @@ def spec_from_mjcf(
         torque[name(j)] = limit
     qpos = model.key_qpos[0] if model.nkey else model.qpos0
     home = {name(j): float(qpos[model.jnt_qposadr[j]]) for j in hinge}
+    for j in hinge:
+        lo, hi = model.jnt_range[j]
+        if model.jnt_limited[j] and not lo - 1e-9 <= home[name(j)] <= hi + 1e-9:
+            raise RobotModelError(
+                f"{path}: joint {name(j)!r}'s home position {home[name(j)]:.4g} rad (the first "
+                f"keyframe's, else qpos0) lies outside its range [{lo:.4g}, {hi:.4g}] rad"
+            )
     return RobotSpec(
         name=path.stem,
         trunk=trunk,

@@ -229,12 +229,19 @@ _WELDED_MJCF = """<mujoco model="welded">
 """
 
 
-def test_ground_truth_with_welded_bodies_matches_mujoco(tmp_path: Path) -> None:
+@pytest.mark.parametrize("ref", [0.0, 0.4], ids=["no_ref", "hinge_ref"])
+def test_ground_truth_with_welded_bodies_matches_mujoco(tmp_path: Path, ref: float) -> None:
     """An MJCF robot with joint-less (welded) bodies, on the trunk and between two hinges, and
     colliders of all five primitive types: its total mass, COM, composite inertia, body frames
-    and descriptions (anchors, axes, COMs, geometric bounds) still equal MuJoCo's."""
+    and descriptions (anchors, axes, COMs, geometric bounds) still equal MuJoCo's; also with a
+    hinge whose ``ref`` (its position in the file's pose) is not 0."""
     path = tmp_path / "welded.xml"
-    path.write_text(_WELDED_MJCF)
+    path.write_text(
+        _WELDED_MJCF.replace(
+            '<joint name="left_knee" axis="1 0 0"',
+            f'<joint name="left_knee" ref="{ref}" axis="1 0 0"',
+        )
+    )
     robot = load_robot_model(
         get_robot(str(path), foot_geoms=("left_foot", "right_foot"), max_torque=5.0)
     )

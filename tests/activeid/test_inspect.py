@@ -140,3 +140,25 @@ def test_embodiment_mjspec_rejects_bad_index() -> None:
     robot = load_robot_model(get_robot("go2"))
     with pytest.raises(IndexError):
         embodiment_mjspec(robot, EmbodimentSampler(robot).nominal(1), 1)
+
+
+def test_inspect_keeps_the_angles_of_a_degree_mode_file(tmp_path: Path) -> None:
+    """A file in MJCF's default unit, degrees, with a joint ``ref`` and a site given by euler
+    angles: the written file (in radians) has the model's ``qpos0`` and site orientation, not
+    the degree values read as radians."""
+    xml = tmp_path / "degrees.xml"
+    xml.write_text("""<mujoco><worldbody>
+      <body name="torso" pos="0 0 0.3"><freejoint/><geom type="box" size="0.1 0.1 0.05" mass="2"/>
+        <site name="imu" pos="0.05 0 0" euler="0 90 0"/>
+        <body name="leg"><joint name="hip" axis="0 1 0" range="-60 60" ref="20"
+            actuatorfrclimited="true" actuatorfrcrange="-5 5"/>
+          <geom type="capsule" fromto="0 0 0 0 0 -0.2" size="0.02" mass="0.3"/>
+          <geom name="foot" type="sphere" pos="0 0 -0.2" size="0.03" mass="0.1"/></body>
+      </body></worldbody></mujoco>""")
+    out = tmp_path / "out"
+    assert main([str(xml), "--feet", "foot", "--samples", "1", "--out", str(out)]) == 0
+    written = mujoco.MjModel.from_xml_path(str(out / "sample_000.xml"))
+    nominal = load_robot_model(get_robot(str(xml), foot_geoms=("foot",))).mjmodel
+    assert nominal.qpos0[7] == pytest.approx(np.deg2rad(20.0))
+    np.testing.assert_allclose(written.qpos0, nominal.qpos0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(written.site_quat, nominal.site_quat, rtol=0, atol=1e-12)

@@ -8,6 +8,7 @@ The facts come from ``spec.reference`` (carried by the project's definitions), n
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from pathlib import Path
 
 import mujoco
@@ -248,6 +249,56 @@ def test_mjcf_robot_without_free_joint_raises(tmp_path: Path) -> None:
     path = _write(tmp_path, _mjcf(free=False))
     with pytest.raises(RobotModelError, match="free joint"):
         get_robot(str(path))
+
+
+_TETRAHEDRON = '<asset><mesh name="tet" vertex="0 0 0  0.05 0 0  0 0.05 0  0 0 0.05"/></asset>'
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (
+            lambda x: x.replace(
+                '<geom name="left_foot" type="sphere"',
+                '<geom name="left_foot" type="mesh" mesh="tet"',
+            ),
+            r"foot geoms \['left_foot'\] are meshes",
+        ),
+        (
+            lambda x: x.replace("<geom ", '<geom contype="0" conaffinity="0" '),
+            "no primitive collision geom is left",
+        ),
+        (
+            lambda x: x.replace(
+                "  </worldbody>",
+                '    <body name="door" pos="1 0 0"><joint name="hinge" axis="0 0 1"/>'
+                '<geom type="box" size="0.1 0.01 0.2" mass="1"/></body>\n  </worldbody>',
+            ),
+            r"hinge joint 'hinge' \(body 'door'\) is not part of the robot",
+        ),
+    ],
+    ids=["mesh_foot", "no_collider", "hinge_outside_the_robot"],
+)
+def test_mjcf_robot_that_would_simulate_wrongly_raises(
+    tmp_path: Path, change: Callable[[str], str], message: str
+) -> None:
+    """A mesh foot (mesh colliders are turned off: the foot would not touch the floor), no
+    primitive collider at all (the robot would fall through the floor) or a hinged body outside
+    the robot give a RobotModelError saying so, not a silently wrong robot or a KeyError."""
+    text = change(_mjcf()).replace("  <worldbody>", f"  {_TETRAHEDRON}\n  <worldbody>")
+    path = _write(tmp_path, text)
+    spec = get_robot(str(path), foot_geoms=("left_foot", "right_foot"), max_torque=5.0)
+    with pytest.raises(RobotModelError, match=message):
+        load_robot_model(spec)
+
+
+def test_mjcf_robot_home_pose_outside_a_joint_range_raises(tmp_path: Path) -> None:
+    """A keyframe that puts a joint outside its range (episodes would start beyond the limit)
+    gives a RobotModelError naming the joint and both numbers."""
+    keyframe = '<keyframe><key qpos="0 0 0.2 1 0 0 0 2.5 0"/></keyframe>'
+    text = _mjcf().replace("</mujoco>", f"{keyframe}\n</mujoco>")
+    with pytest.raises(RobotModelError, match=r"'left_hip'.s home position 2.5 rad.*\[-1, 1\]"):
+        get_robot(str(_write(tmp_path, text)))
 
 
 def test_mjcf_robot_ball_joint_raises(tmp_path: Path) -> None:
