@@ -115,16 +115,23 @@ def test_inspect_unknown_robot_exits_2(tmp_path: Path, capsys: pytest.CaptureFix
     assert all(name in message for name in ROBOT_NAMES)
 
 
-def test_inspect_mjcf_robot_with_feet(tmp_path: Path) -> None:
-    """An MJCF robot with ``--feet`` is inspected, and a bad foot name exits with status 2."""
-    xml = tmp_path / "hopper.xml"
-    xml.write_text("""<mujoco><compiler angle="radian"/><worldbody>
+def _hopper(path: Path, compiler: str, hip: str, trunk_extra: str = "") -> Path:
+    """Write a one-legged MJCF robot with a foot geom ``foot``: ``compiler`` element, the hip's
+    extra attributes, more elements on the trunk."""
+    path.write_text(f"""<mujoco>{compiler}<worldbody>
       <body name="torso" pos="0 0 0.3"><freejoint/><geom type="box" size="0.1 0.1 0.05" mass="2"/>
-        <body name="leg"><joint name="hip" axis="0 1 0" range="-1 1" actuatorfrclimited="true"
+        {trunk_extra}
+        <body name="leg"><joint name="hip" axis="0 1 0" {hip} actuatorfrclimited="true"
             actuatorfrcrange="-5 5"/>
           <geom type="capsule" fromto="0 0 0 0 0 -0.2" size="0.02" mass="0.3"/>
           <geom name="foot" type="sphere" pos="0 0 -0.2" size="0.03" mass="0.1"/></body>
       </body></worldbody></mujoco>""")
+    return path
+
+
+def test_inspect_mjcf_robot_with_feet(tmp_path: Path) -> None:
+    """An MJCF robot with ``--feet`` is inspected, and a bad foot name exits with status 2."""
+    xml = _hopper(tmp_path / "hopper.xml", '<compiler angle="radian"/>', 'range="-1 1"')
     out = tmp_path / "out"
     assert main([str(xml), "--feet", "foot", "--samples", "1", "--out", str(out)]) == 0
     m = mujoco.MjModel.from_xml_path(str(out / "sample_000.xml"))
@@ -146,15 +153,8 @@ def test_inspect_keeps_the_angles_of_a_degree_mode_file(tmp_path: Path) -> None:
     """A file in MJCF's default unit, degrees, with a joint ``ref`` and a site given by euler
     angles: the written file (in radians) has the model's ``qpos0`` and site orientation, not
     the degree values read as radians."""
-    xml = tmp_path / "degrees.xml"
-    xml.write_text("""<mujoco><worldbody>
-      <body name="torso" pos="0 0 0.3"><freejoint/><geom type="box" size="0.1 0.1 0.05" mass="2"/>
-        <site name="imu" pos="0.05 0 0" euler="0 90 0"/>
-        <body name="leg"><joint name="hip" axis="0 1 0" range="-60 60" ref="20"
-            actuatorfrclimited="true" actuatorfrcrange="-5 5"/>
-          <geom type="capsule" fromto="0 0 0 0 0 -0.2" size="0.02" mass="0.3"/>
-          <geom name="foot" type="sphere" pos="0 0 -0.2" size="0.03" mass="0.1"/></body>
-      </body></worldbody></mujoco>""")
+    site = '<site name="imu" pos="0.05 0 0" euler="0 90 0"/>'
+    xml = _hopper(tmp_path / "degrees.xml", "", 'range="-60 60" ref="20"', site)
     out = tmp_path / "out"
     assert main([str(xml), "--feet", "foot", "--samples", "1", "--out", str(out)]) == 0
     written = mujoco.MjModel.from_xml_path(str(out / "sample_000.xml"))
