@@ -17,8 +17,9 @@ every simulated robot here shares:
   iterations, pyramidal friction cones;
 * a keyframe ``nominal``: trunk at the origin with identity orientation, joints at their nominal
   positions;
-* joint ranges clipped to [-pi, pi], the domain the randomization and descriptions use (ANYmal C's
-  +-3 pi hip and knee ranges, i.e. unlimited joints, become +-pi).
+* joint ranges clipped to [-pi, pi], the domain the randomization and descriptions use: ANYmal C's
+  +-3 pi hip and knee ranges (unlimited joints) become +-pi, and so do the ends beyond it of Go2's
+  thighs (front up to 3.49 rad, rear 4.54) and T1's shoulder pitch (-3.31).
 """
 
 from __future__ import annotations
