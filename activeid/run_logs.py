@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import bisect
 import csv
+import warnings
 from pathlib import Path
 
 #: Panels of :func:`plot_run`: title -> metrics drawn in it (per-robot ones as ``<robot>/<name>``).
@@ -47,13 +48,22 @@ def read_scalars(run_dir: str | Path) -> dict[str, tuple[list[float], list[float
     for path in sorted(root.rglob("*.csv")):
         frames, values = [], []
         with path.open(newline="") as f:
-            for row in csv.reader(f):
-                if len(row) == 2:
-                    frame = float(row[0])
-                    keep = bisect.bisect_left(frames, frame)
-                    del frames[keep:], values[keep:]
-                    frames.append(frame)
-                    values.append(float(row[1]))
+            for line, row in enumerate(csv.reader(f), 1):
+                if len(row) != 2:
+                    continue
+                try:
+                    frame, value = float(row[0]), float(row[1])
+                except ValueError:
+                    warnings.warn(
+                        f"{path}:{line}: skipped the unreadable row {row!r} (a run cut off "
+                        "while writing it?)",
+                        stacklevel=2,
+                    )
+                    continue
+                keep = bisect.bisect_left(frames, frame)
+                del frames[keep:], values[keep:]
+                frames.append(frame)
+                values.append(value)
         out[path.relative_to(root).with_suffix("").as_posix()] = (frames, values)
     return out
 

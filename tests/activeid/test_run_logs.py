@@ -30,3 +30,13 @@ def test_a_resume_from_an_older_checkpoint_replaces_the_rows_it_logs_again(
 def test_a_folder_without_scalars_is_named_in_the_error(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="holds no logged scalars"):
         read_scalars(tmp_path)
+
+
+def test_a_row_cut_off_while_written_is_skipped_with_a_warning_naming_it(tmp_path: Path) -> None:
+    """A run killed mid-write leaves a last row like ``96,``: reading the run warns, naming the
+    file and line, and keeps every complete row."""
+    (tmp_path / "scalars").mkdir()
+    (tmp_path / "scalars" / "reward_id.csv").write_text("32,0.5\n64,0.6\n96,\n")
+    with pytest.warns(UserWarning, match=r"reward_id.csv:3: skipped the unreadable row"):
+        read = read_scalars(tmp_path)
+    assert read["reward_id"] == ([32, 64], [0.5, 0.6])
