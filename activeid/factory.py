@@ -45,9 +45,6 @@ def make_env(
     unknown = set(env_options) - valid
     if unknown:
         raise TypeError(f"unknown env option(s) {sorted(unknown)}; valid: {sorted(valid)}")
-    if isinstance(robots, (str, Path, RobotSpec)):
-        robots = (robots,)
-    robots = tuple(r if isinstance(r, RobotSpec) else str(r) for r in robots)
     if isinstance(randomization, dict):
         randomization = RandomizationCfg(**randomization)
     cfg = EnvCfg(

@@ -441,9 +441,13 @@ class ActiveIdTrainer:
         owner = weakref.ref(self)
 
         def keep_critic_value(module: Any, args: Any, output: TensorDictBase) -> None:
+            """While the PPO loss runs, keep the critic's value estimate (detached) for the
+            explained variance."""
             trainer = owner()
-            if trainer is not None:
-                trainer._keep_critic_value(module, args, output)
+            if trainer is not None and trainer._critic_values is not None:
+                trainer._critic_values.append(
+                    output.get(trainer.ppo_loss.tensor_keys.value).detach()
+                )
 
         self.ppo_loss.critic_network.register_forward_hook(keep_critic_value)
         # Values come from values() (chunked critic passes), so GAE runs without a network.
@@ -760,12 +764,6 @@ class ActiveIdTrainer:
         out["grad_norm"] = torch.linalg.vector_norm(torch.stack(list(norms.values())))
         out.update({f"grad_norm_{name}": norm for name, norm in norms.items()})
         return TensorDict(out, batch_size=[], device=self.device)
-
-    def _keep_critic_value(self, module: Any, args: Any, output: TensorDictBase) -> None:
-        """Forward hook of the PPO loss's critic: while the loss runs, keeps its value estimate
-        (detached) for the explained variance."""
-        if self._critic_values is not None:
-            self._critic_values.append(output.get(self.ppo_loss.tensor_keys.value).detach())
 
     def _recurrent_keys(self) -> list:
         """Root keys of recurrent states whose ``"next"`` value becomes the next step's root

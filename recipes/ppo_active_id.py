@@ -121,7 +121,7 @@ class _FolderClaim:
                 break
 
 
-def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim | None]:
+def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim]:
     """``cfg`` with ``logger.exp_name`` moved to the next free name (``<name>_1``, ...) if its
     run folder already holds files, so that a new run never overwrites another's checkpoint and
     appends to its logs, and the claim on the folder it got. The folder is taken by creating its

@@ -166,11 +166,12 @@ class EnvCfg(EnvOptions):
 
     Attributes:
         robots: Registered robot names, MJCF paths or :class:`~activeid.robots.RobotSpec` objects
-            (:func:`~activeid.robots.get_robot` with the options an MJCF file needs).
+            (:func:`~activeid.robots.get_robot` with the options an MJCF file needs), or one
+            of them alone.
         randomization: Embodiment randomization ranges.
     """
 
-    robots: Sequence[str | RobotSpec] = ("go2",)
+    robots: str | os.PathLike | RobotSpec | Sequence[str | os.PathLike | RobotSpec] = ("go2",)
     randomization: RandomizationCfg = field(default_factory=RandomizationCfg)
 
 
