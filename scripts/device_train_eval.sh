@@ -22,6 +22,7 @@ fi
 if [ "$EVAL_S" = 0 ]; then  # train only (timeout 0 would mean no limit): evaluate in a later call
   tail -n 30 "$O/train_run.txt"; exit 0
 fi
+rm -rf /tmp/eval  # a warm machine's earlier outputs must not come back as this call's
 timeout -k 30 -s TERM "$EVAL_S" python3 recipes/evaluate.py checkpoint="${CHECKPOINT:-/tmp/runs/gpu/checkpoint.pt}" out=/tmp/eval \
   eval.num_embodiments=16 eval.baseline_iterations=${BASELINE_ITERS:-2} 2>&1 | quiet > "$O/eval.txt"
 [ -d /tmp/eval ] && tar -C /tmp -czf "$O/eval_files.tgz" eval
