@@ -4,11 +4,14 @@ A checkpoint is a nested dict of tensors and plain Python values (saved with ``t
 loaded with ``torch.load(weights_only=True)``, so loading a file runs no pickled code). It is
 written to a temporary file in the same folder, flushed and fsynced, then renamed over the target
 (``os.replace`` is atomic on POSIX), and the folder is fsynced: a run killed mid-write leaves the
-previous checkpoint intact.
+previous checkpoint intact, and its temporary file, which the next write of that checkpoint
+removes. The file gets the mode an ordinary file gets (``0o666`` less the umask), so that other
+users of a shared machine can evaluate it as they can read the run's logs.
 """
 
 from __future__ import annotations
 
+import glob
 import os
 import signal
 import tempfile
@@ -20,11 +23,18 @@ import torch
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
-    """Write ``state`` to ``path`` atomically (temp file + fsync + rename); return the path."""
+    """Write ``state`` to ``path`` atomically (temp file + fsync + rename); return the path.
+
+    Temporary files of ``path`` left by an earlier writer that was killed mid-write are removed
+    first (one run writes a checkpoint path at a time)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    prefix = f".{path.name}."
+    for stale in path.parent.glob(f"{glob.escape(prefix)}*.tmp"):
+        stale.unlink(missing_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0o600 would keep it from other users
         with os.fdopen(fd, "wb") as f:
             torch.save(state, f)
             f.flush()
@@ -35,6 +45,13 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
         raise
     _fsync_folder(path.parent)
     return path
+
+
+def _umask() -> int:
+    """The process's umask (reading it means setting it: set back at once)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def _fsync_folder(folder: Path) -> None:
@@ -76,6 +93,8 @@ class StopRequest:
 
     def __init__(self) -> None:
         self.requested = False
+        #: The first signal received (None: none).
+        self.signal: signal.Signals | None = None
         self._previous: dict[int, Any] = {}
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
@@ -83,10 +102,8 @@ class StopRequest:
         if self.requested:  # a second signal: stop now
             raise KeyboardInterrupt
         self.requested = True
-        print(
-            f"\nreceived {signal.Signals(signum).name}: "
-            "finishing this iteration, writing a checkpoint"
-        )
+        self.signal = signal.Signals(signum)
+        print(f"\nreceived {self.signal.name}: finishing this iteration, writing a checkpoint")
 
     def __enter__(self) -> StopRequest:
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
+from tqdm import tqdm
 
 from activeid import keys
 from activeid.descriptions import GENERAL_SLICES, GENERAL_UNITS, JOINT_SLICES, JOINT_UNITS
@@ -131,13 +132,16 @@ def _with_envs(cfg: DictConfig, num_envs: int) -> DictConfig:
 def train_baseline(cfg: DictConfig, method: str, progress: bool = False) -> ActiveIdTrainer:
     """A fresh identifier trained on data from a passive excitation (identifier-only PPO loop)."""
     trainer = ActiveIdTrainer(cfg, actions=method)
-    for _ in range(cfg.eval.baseline_iterations):
+    bar = tqdm(
+        range(cfg.eval.baseline_iterations),
+        desc=f"{method} baseline",
+        unit="iteration",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    for _ in bar:
         metrics = trainer.iteration_step()
-        if progress:
-            print(
-                f"  {method} iteration {trainer.iteration}: "
-                f"mse_joint={metrics['mse_joint']:.4f} mse_general={metrics['mse_general']:.4f}"
-            )
+        bar.set_postfix({k: f"{metrics[k]:.4f}" for k in ("mse_joint", "mse_general")})
     return trainer
 
 

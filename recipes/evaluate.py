@@ -12,6 +12,7 @@ and writes ``table.txt``, ``final_errors.csv`` (all fields), ``errors_over_time.
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 from activeid.checkpoint import load_checkpoint
@@ -70,10 +71,13 @@ def main(argv: list[str]) -> int:
                 f"({cfg.eval.baseline_iterations} iterations)"
             )
             trainer = train_baseline(cfg, method, progress=True)
+        envs = cfg.eval.num_embodiments * len(cfg.robots)
+        print(f"evaluating {method}: one {cfg.env.episode_length_s:g} s episode of {envs} envs")
+        start = time.perf_counter()
         results.append(evaluate_method(trainer, cfg, method))
         del trainer
         release_memory(cfg.device)  # its envs and graphs, before the next method's are built
-        print(f"evaluated {method}")
+        print(f"evaluated {method} ({time.perf_counter() - start:.0f} s)")
     table = write_report(results, out, budget)
     print(table, flush=True)
     write_figure(results, out / "identification_errors.png")

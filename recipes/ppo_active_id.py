@@ -14,14 +14,18 @@ Configuration: recipes/configs/ppo_active_id.yaml (+ .warp.yaml for backend=warp
 in activeid/config.py. Writes to logger.log_dir/logger.exp_name: the effective config, CSV (or
 TensorBoard) scalars and checkpoints (atomic; also on SIGINT/SIGTERM). A new run never writes into
 a folder that holds another run: it takes the next free name (exp_name_1, exp_name_2, ...).
-resume=PATH continues the checkpoint's run with the checkpoint's configuration; key=value items
-change it (e.g. collector.total_frames=... to train longer; the annealed learning rate then
-follows the longer schedule, so it rises to that schedule's value at the current iteration).
+resume=PATH continues the checkpoint's run with the checkpoint's configuration, in the folder the
+checkpoint lies in; key=value items change it (e.g. collector.total_frames=... to train longer; the
+annealed learning rate then follows the longer schedule, so it rises to that schedule's value at the
+current iteration), but for seed, env.num_envs and collector.rollout_steps, which it keeps.
+Exit status: 0 when the run (or its collector.run_iterations share) is done, 2 for bad input, 130 or
+143 when SIGINT or SIGTERM stopped it early (its checkpoint written: resume it).
 """
 
 from __future__ import annotations
 
 import itertools
+import signal
 import sys
 from pathlib import Path
 
@@ -41,6 +45,8 @@ SUMMARY = ("reward_id", "mse_joint", "mse_general", "steps_per_s")
 def main(argv: list[str]) -> int:
     if {"-h", "--help", "help"} & set(argv):
         print(__doc__.strip())
+        defaults = OmegaConf.to_yaml(load_cfg(CONFIG, []))
+        print(f"\nThe configuration's keys and defaults (backend=mujoco):\n\n{defaults}")
         return 0
     state, claim = None, None
     try:
@@ -51,6 +57,9 @@ def main(argv: list[str]) -> int:
         if resume:
             state = _load_resumable(resume)
             cfg = saved_cfg(state["config"], [*argv, f"resume={resume}"])
+            _check_resumable(state["config"], cfg, resume)
+            if not any(a.split("=", 1)[0] in _FOLDER_KEYS for a in argv):
+                cfg = _beside_the_checkpoint(cfg, resume)
         distributed.init(cfg.device)  # joins torchrun's process group when WORLD_SIZE > 1
         if state is None and distributed.is_main():
             cfg, claim = _in_a_fresh_folder(cfg)
@@ -83,6 +92,48 @@ def _load_resumable(path: str) -> dict:
     if "config" not in state:
         raise ConfigError(f"resume={path} is not a checkpoint of this recipe (no config)")
     return state
+
+
+#: Settings a resumed run keeps from its checkpoint, and why.
+_FIXED_ON_RESUME = {
+    "seed": "the checkpoint holds the run's RNG streams, which a resumed run continues whatever "
+    "the seed; start a new run for another seed",
+    "env.num_envs": "the frames of an iteration would change, and with them the iteration count "
+    "and the learning-rate schedule",
+    "collector.rollout_steps": "the frames of an iteration would change, and with them the "
+    "iteration count and the learning-rate schedule",
+}
+#: Command-line keys that say where a run writes: given with resume=, they are followed.
+_FOLDER_KEYS = ("logger.log_dir", "logger.exp_name", "checkpoint_path")
+
+
+def _check_resumable(saved: dict, cfg: DictConfig, path: str) -> None:
+    """A one-line :class:`ConfigError` for a change of a :data:`_FIXED_ON_RESUME` setting."""
+    for key, why in _FIXED_ON_RESUME.items():
+        old, new = OmegaConf.select(OmegaConf.create(saved), key), OmegaConf.select(cfg, key)
+        if old != new:
+            raise ConfigError(
+                f"resume={path} does not fit this configuration: {key} ({old} -> {new}) cannot "
+                f"change on resume ({why})"
+            )
+
+
+def _beside_the_checkpoint(cfg: DictConfig, path: str) -> DictConfig:
+    """``cfg`` writing beside the checkpoint at ``path`` when that is not where its run wrote it
+    (a copied or moved run folder, or a ``weights.pt`` taken to another machine), instead of
+    into the run folder its configuration names, which may hold that run or another."""
+    here = Path(path).resolve()
+    run_dir = Path(cfg.logger.log_dir) / cfg.logger.exp_name
+    written = Path(cfg.checkpoint_path) if cfg.checkpoint_path else run_dir / "checkpoint.pt"
+    if here in (written.resolve(), written.with_name("weights.pt").resolve()):
+        return cfg
+    own_path = "" if here.name in ("checkpoint.pt", "weights.pt") else str(here)
+    moved = {
+        "logger": {"log_dir": str(here.parent.parent), "exp_name": here.parent.name},
+        "checkpoint_path": own_path,
+    }
+    print(f"note: {path} is not where its run wrote it ({written}); this run writes beside it")
+    return OmegaConf.merge(cfg, moved)
 
 
 def _restore(trainer: ActiveIdTrainer, state: dict, path: str) -> None:
@@ -159,6 +210,16 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
     main_rank = distributed.is_main()  # the only rank that logs, prints and writes files
     run_dir = Path(cfg.logger.log_dir) / cfg.logger.exp_name
     ckpt_path = Path(cfg.checkpoint_path) if cfg.checkpoint_path else run_dir / "checkpoint.pt"
+    last = trainer.total_iterations
+    if cfg.collector.run_iterations > 0:
+        last = min(last, trainer.iteration + cfg.collector.run_iterations)
+    if trainer.iteration >= last:  # a finished run resumed: nothing is written
+        if main_rank:
+            print(
+                f"nothing to do: the run is complete ({trainer.iteration} iterations, "
+                f"{trainer.frames} frames); collector.total_frames=... trains it longer"
+            )
+        return 0
     if main_rank:
         run_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
@@ -175,9 +236,6 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
             experiment_name=cfg.logger.exp_name,
         )
 
-    last = trainer.total_iterations
-    if cfg.collector.run_iterations > 0:
-        last = min(last, trainer.iteration + cfg.collector.run_iterations)
     if main_rank:
         per = trainer.frames_per_iteration
         total = trainer.total_iterations * per
@@ -209,14 +267,21 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
                 checkpoint(trainer, ckpt_path)
     bar.close()
     checkpoint(trainer, ckpt_path)
+    # Stopped by a signal (here or on another rank): 128 + its number, as a shell reports a
+    # process the signal ended, so that a job script can tell "resume me" from "done".
+    status = 0
+    if trainer.iteration < last:
+        status = 128 + (stop.signal or signal.SIGTERM)
     if not main_rank:
-        return 0
+        return status
     if first_metrics is not None:
         print("            " + "  ".join(f"{k:>12}" for k in SUMMARY))
         print("first iter  " + "  ".join(f"{first_metrics[k]:12.4g}" for k in SUMMARY))
         print("last iter   " + "  ".join(f"{metrics[k]:12.4g}" for k in SUMMARY))
     print(f"iteration {trainer.iteration}, {trainer.frames} frames; checkpoint: {ckpt_path}")
-    return 0
+    if status:
+        print(f"stopped before iteration {last}; continue with resume={ckpt_path}")
+    return status
 
 
 def checkpoint(trainer: ActiveIdTrainer, path: Path) -> None:

@@ -36,6 +36,30 @@ def test_a_write_that_fails_midway_leaves_the_previous_checkpoint_and_no_temp_fi
     assert os.listdir(tmp_path) == ["checkpoint.pt"]
 
 
+def test_a_write_removes_a_killed_writers_temp_file_and_leaves_a_readable_file(
+    tmp_path: Path,
+) -> None:
+    """A writer killed mid-write (SIGKILL: no cleanup) leaves its temp file; the next write of the
+    same checkpoint removes it, and not other files' temp files. The checkpoint gets an ordinary
+    file's mode (the umask's), not mkstemp's owner-only 0o600."""
+    (tmp_path / ".checkpoint.pt.k1ll3d.tmp").write_bytes(b"half a checkpoint")
+    (tmp_path / ".weights.pt.other.tmp").write_bytes(b"another file's")
+    old = os.umask(0o022)
+    try:
+        path = save_checkpoint(tmp_path / "checkpoint.pt", {"iteration": 1})
+    finally:
+        os.umask(old)
+    assert sorted(os.listdir(tmp_path)) == [".weights.pt.other.tmp", "checkpoint.pt"]
+    assert path.stat().st_mode & 0o777 == 0o644
+
+
+def test_stop_request_names_the_signal_it_received() -> None:
+    with StopRequest() as stop:
+        assert stop.signal is None
+        signal.raise_signal(signal.SIGINT)
+    assert stop.requested and stop.signal == signal.SIGINT
+
+
 class _Payload:
     def __reduce__(self) -> tuple:
         return (print, ("unpickled code ran",))

@@ -275,8 +275,9 @@ def test_portable_checkpoint_resumes_networks_with_fresh_envs(tmp_path: Path) ->
     assert resumed.iteration == 2
 
 
-def test_recipe_sigterm_writes_checkpoint_and_exits_cleanly(tmp_path: Path) -> None:
-    """SIGTERM mid-run: the recipe finishes its iteration, writes a checkpoint and exits 0."""
+def test_recipe_sigterm_writes_checkpoint_and_exits_with_the_signals_status(tmp_path: Path) -> None:
+    """SIGTERM mid-run: the recipe finishes its iteration, writes a checkpoint and exits with
+    128 + SIGTERM (143), as a process the signal ended, saying how to continue."""
     import signal
     import time
 
@@ -300,8 +301,8 @@ def test_recipe_sigterm_writes_checkpoint_and_exits_cleanly(tmp_path: Path) -> N
         time.sleep(0.5)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=300)
-    assert proc.returncode == 0, err[-2000:]
-    assert "SIGTERM" in out
+    assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
+    assert "SIGTERM" in out and "continue with resume=" in out
     state = load_checkpoint(tmp_path / "sig" / "checkpoint.pt")
     assert 1 <= state["iteration"] < state["config"]["collector"]["total_frames"] // 32
 

@@ -3,6 +3,7 @@ nothing written), a fresh folder per new run, and resuming with the checkpoint's
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
@@ -28,7 +29,10 @@ def recipe(load_recipe: Callable[[str], ModuleType]) -> ModuleType:
 
 def test_help_prints_the_usage(recipe: ModuleType, capsys: pytest.CaptureFixture) -> None:
     assert recipe.main(["--help"]) == 0
-    assert "resume=" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "resume=" in out
+    # Every key with its default, nested keys under their sections.
+    assert "\nenv:\n" in out and "\n  num_envs: 8\n" in out and "\n  rollout_steps:" in out
 
 
 @pytest.mark.parametrize(
@@ -83,6 +87,35 @@ def test_new_runs_take_fresh_folders_and_resume_takes_the_checkpoints_config(
     err = capsys.readouterr().err.strip()
     assert "does not fit" in err and "env.num_envs (2 -> 4)" in err and "\n" not in err
     assert load_checkpoint(first)["iteration"] == 2
+
+
+def test_resume_keeps_the_seed_and_iteration_size_and_writes_beside_the_checkpoint(
+    small_networks: list[str], recipe: ModuleType, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """A resumed run refuses a new seed (its RNG streams come from the checkpoint) and a new
+    iteration size (the iteration count and lr schedule would no longer match the frames); a
+    copy of a run folder continues in the copy, leaving the original as it was; a complete run
+    resumed again writes nothing."""
+    args = [*TINY, *small_networks, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
+    assert recipe.main([*args, "collector.run_iterations=3"]) == 0
+    run, copy = tmp_path / "run", tmp_path / "copy"
+    for item, change in [("seed=7", "seed ("), ("collector.rollout_steps=4", "(8 -> 4)")]:
+        capsys.readouterr()
+        assert recipe.main([f"resume={run / 'checkpoint.pt'}", item]) == 2
+        err = capsys.readouterr().err
+        assert change in err and "cannot change on resume" in err, err
+    shutil.copytree(run, copy)
+    original = (run / "checkpoint.pt").read_bytes()
+    assert recipe.main([f"resume={copy / 'checkpoint.pt'}"]) == 0
+    assert load_checkpoint(copy / "checkpoint.pt")["iteration"] == 4  # total_frames=64: 4 of 16
+    assert (run / "checkpoint.pt").read_bytes() == original
+    assert len((run / "scalars" / "lr.csv").read_text().splitlines()) == 3
+    assert len((copy / "scalars" / "lr.csv").read_text().splitlines()) == 4
+    done = (copy / "checkpoint.pt").read_bytes()
+    capsys.readouterr()
+    assert recipe.main([f"resume={copy / 'checkpoint.pt'}"]) == 0
+    assert "nothing to do" in capsys.readouterr().out
+    assert (copy / "checkpoint.pt").read_bytes() == done
 
 
 def test_runs_started_at_once_take_different_folders(recipe: ModuleType, tmp_path: Path) -> None:
