@@ -7,29 +7,36 @@ field names, and :func:`write_model_fields` is the one function both backends us
 (numpy views of a CPU ``MjModel`` or torch views of MuJoCo-Warp's per-world arrays), followed by
 the constants recomputation (``mj_setConst`` / ``mujoco_warp.set_const``).
 
-How each parameter is drawn (``U`` uniform, ``s`` the global size scale; ranges are
-:class:`RandomizationCfg` fields, the defaults below):
+How each parameter is drawn (``U`` uniform, ``s`` the global size scale; the name in brackets is
+the :class:`RandomizationCfg` field, and the recipe's ``randomization.<field>`` key, that holds the
+range, here at its default):
 
-* size scale ``s ~ U(0.8, 1.2)``: all lengths scale with ``s`` (body and geom positions, geom sizes,
-  COMs), masses with ``s^3``, inertias with ``s^5``, torque limits and PD gains with ``s^3``;
-* link lengths: each body's offset from its parent ``* U(0.85, 1.15)``;
-* link masses ``* U(0.7, 1.3)``, trunk mass ``* U(0.7, 1.6)``;
+* size scale ``s ~ U(0.8, 1.2)`` [``size_scale``]: all lengths scale with ``s`` (body and geom
+  positions, geom sizes, COMs), masses with ``s^3``, inertias with ``s^5``, torque limits and PD
+  gains with ``s^e``, ``e = 3`` [``size_exponent_actuation``];
+* link lengths: each body's offset from its parent ``* U(0.85, 1.15)`` [``link_length_scale``];
+* link masses ``* U(0.7, 1.3)`` [``link_mass_scale``], trunk mass ``* U(0.7, 1.6)``
+  [``trunk_mass_scale``];
 * link inertias: the principal *second moments of mass* ``S_i = (I_j + I_k - I_i) / 2`` (the
   diagonal of the pseudo-inertia, cf. Rucker & Wensing 2022) are scaled ``* mass factor *
-  U(0.8, 1.25)`` per axis and mapped back (``I_i = S_j + S_k``), so that every sample is a
-  physical mass distribution: positive definite and inside the triangle inequality, not pushed
-  onto its boundary as scaling the moments themselves would;
-* link COM ``+ U(-0.02, 0.02) m * s`` per axis, trunk COM ``+ U(-0.04, 0.04) m * s``;
-* joint axis tilted by ``U(0, 0.1)`` rad about a random perpendicular direction;
-* nominal position ``home + U(-0.3, 0.3)`` rad, inside the range;
-* joint range: each end ``+ U(-0.4, 0.4)`` rad, clipped to ``[-pi, pi]`` and kept at least 0.1 rad
-  beyond the nominal position on both sides;
-* max torque ``* U(0.6, 1.4) * s^3``, max velocity ``* U(0.5, 1.5)``;
-* damping ``U(0, 0.05) * tau_nom``, stiction (frictionloss) ``U(0, 0.03) * tau_nom``, stiffness
-  ``U(0, 0.1) * tau_nom`` (spring towards the nominal position), where ``tau_nom`` is the joint's
-  nominal torque limit in N m (so light joints get light friction);
-* rotor inertia (armature) ``U(0, 0.015)`` kg m^2 (the paper's range);
-* kp, kd, action scale: one scalar each per robot, ``* U(0.6, 1.4)`` (gains also ``* s^3``).
+  U(0.8, 1.25)`` [``inertia_scale``] per axis and mapped back (``I_i = S_j + S_k``), so that every
+  sample is a physical mass distribution: positive definite and inside the triangle inequality,
+  not pushed onto its boundary as scaling the moments themselves would;
+* link COM ``+ U(-0.02, 0.02) m * s`` per axis [``link_com_offset``], trunk COM
+  ``+ U(-0.04, 0.04) m * s`` [``trunk_com_offset``];
+* joint axis tilted by ``U(0, 0.1)`` rad [``axis_tilt``] about a random perpendicular direction;
+* nominal position ``home + U(-0.3, 0.3)`` rad [``nominal_offset``], inside the range;
+* joint range: each end ``+ U(-0.4, 0.4)`` rad [``range_offset``], clipped to ``[-pi, pi]`` and
+  kept at least 0.1 rad [``range_margin``] beyond the nominal position on both sides;
+* max torque ``* U(0.6, 1.4) * s^e`` [``max_torque_scale``], max velocity ``* U(0.5, 1.5)``
+  [``max_velocity_scale``];
+* damping ``U(0, 0.05) * tau_nom`` [``damping_per_torque``], stiction (frictionloss)
+  ``U(0, 0.03) * tau_nom`` [``stiction_per_torque``], stiffness ``U(0, 0.1) * tau_nom``
+  [``stiffness_per_torque``] (a spring towards the nominal position), where ``tau_nom`` is the
+  joint's nominal torque limit in N m (so light joints get light friction);
+* rotor inertia (armature) ``U(0, 0.015)`` kg m^2 [``rotor_inertia``] (the paper's range);
+* kp, kd, action scale: one scalar each per robot, ``* U(0.6, 1.4)`` [``kp_scale``,
+  ``kd_scale``, ``action_scale_scale``] (gains also ``* s^e``).
 
 Set ``RandomizationCfg(enabled=False)`` to sample the nominal robot.
 """

@@ -349,10 +349,32 @@ def test_describe_matches_mujoco_geometry(
     )
 
 
+def _child_joint_counts(m: mujoco.MjModel, joint_ids: np.ndarray) -> np.ndarray:
+    """Per joint of ``joint_ids``, from the MjModel's tree alone: how many hinge joints have the
+    joint's body as their nearest hinge-jointed ancestor body (reached up through joint-less,
+    welded bodies; the trunk's free joint is no hinge)."""
+    hinges = [k for k in range(m.njnt) if m.jnt_type[k] == mujoco.mjtJoint.mjJNT_HINGE]
+    hinge_bodies = {int(m.jnt_bodyid[k]) for k in hinges}
+
+    def jointed_ancestor(body: int) -> int:
+        parent = int(m.body_parentid[body])
+        while parent != 0 and parent not in hinge_bodies:
+            parent = int(m.body_parentid[parent])
+        return parent
+
+    owners = [jointed_ancestor(int(m.jnt_bodyid[k])) for k in hinges]
+    return np.array([owners.count(int(m.jnt_bodyid[j])) for j in joint_ids], dtype=np.float64)
+
+
 def _assert_descriptions_match_mujoco(
     robot: RobotModel, samples: EmbodimentSample, desc: Descriptions
 ) -> None:
+    """Every sample's joint and general descriptions equal what MuJoCo computes for it: anchors,
+    axes, COMs, masses, inertias, joint parameters, child-joint counts (from the model's tree),
+    trunk fields, spawn height and dimensions."""
     colliders = robot.geom_ids[robot.geom_is_collider]
+    children = _child_joint_counts(robot.mjmodel, robot.joint_ids)
+    assert children.any() and not children.all()  # some joints have children, leaves have none
     for i in range(samples.batch_size[0]):
         m, d = _mujoco_at_nominal_pose(robot, samples, i)
         joint = desc.joint[i].numpy()
@@ -377,6 +399,7 @@ def _assert_descriptions_match_mujoco(
             ("stiction", m.dof_frictionloss[dof]),
             ("stiffness", m.jnt_stiffness[jid]),
             ("range", m.jnt_range[jid]),
+            ("num_children", children),
         ):
             np.testing.assert_allclose(
                 joint[:, JOINT_SLICES[name]].reshape(value.shape), value, rtol=1e-12, err_msg=name

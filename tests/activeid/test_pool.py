@@ -181,14 +181,27 @@ def test_cpu_row_resets_equal_the_full_batch_masked_path() -> None:
 @pytest.mark.warp
 def test_pool_on_warp_cpu_device_gives_finite_rollout() -> None:
     """The warp backend takes pool resets through its masked field write (warp on the CPU
-    device)."""
+    device, made to take the full-batch masked path that CUDA runs instead of the CPU's row
+    path): each reset world gets the body masses of the pool entry it drew, the world not reset
+    keeps its own, and a rollout stays finite."""
     pytest.importorskip("mujoco_warp")
-    env = make_env(backend="warp", device="cpu", robots=("go2",), num_envs=2, pool_size=4)
-    td = env.rollout(5, break_when_any_done=False)
-    assert torch.isfinite(td["next", "obs", "joint_state"]).all()
-    masses = env.blocks[0].backend.read_field("body_mass")[:, 1]
-    pool_masses = env.blocks[0].pool.entries["field.body_mass"][:, 1]
-    assert all(bool((pool_masses == m).any()) for m in masses)
+    env = make_env(backend="warp", device="cpu", robots=("go2",), num_envs=3, pool_size=4, seed=0)
+    env._row_pool_resets = False
+    td = env.reset()
+    block = env.blocks[0]
+    before = block.backend.read_field("body_mass")
+    mask = torch.tensor([True, False, True])
+    rng_state = env.device_rng.get_state()
+    index, _ = env._pool_draw(block)  # the draw the reset below makes
+    env.device_rng.set_state(rng_state)
+    env.reset(td.set("_reset", mask[:, None]))
+    after = block.backend.read_field("body_mass")
+    drawn = block.pool.entries["field.body_mass"][index].to(after.dtype)
+    assert not torch.equal(drawn[mask], before[mask])  # the reset worlds must change
+    torch.testing.assert_close(after[mask], drawn[mask], rtol=0, atol=0)
+    torch.testing.assert_close(after[~mask], before[~mask], rtol=0, atol=0)
+    rollout = env.rollout(5, break_when_any_done=False)
+    assert torch.isfinite(rollout["next", "obs", "joint_state"]).all()
 
 
 def test_failed_reset_capture_falls_back_to_the_eager_reset() -> None:

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from activeid import randomization
 from activeid.inspect import embodiment_mjspec
 from activeid.randomization import (
     EmbodimentSample,
@@ -170,19 +171,61 @@ def _corr(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1])
 
 
+#: Ranges unlike the defaults and unlike each other (the defaults share (0.6, 1.4) between kp, kd,
+#: action scale and max torque, so a factor drawn from another's range would not show), and an
+#: actuation size exponent other than 3 (the one of the masses).
+DISTINCT_CFG = RandomizationCfg(
+    size_scale=(0.75, 1.25),
+    link_length_scale=(0.8, 1.1),
+    link_mass_scale=(0.6, 1.2),
+    trunk_mass_scale=(0.9, 1.8),
+    inertia_scale=(0.7, 1.3),
+    link_com_offset=0.015,
+    trunk_com_offset=0.05,
+    axis_tilt=0.12,
+    nominal_offset=0.25,
+    range_offset=0.35,
+    range_margin=0.12,
+    max_torque_scale=(0.5, 1.35),
+    max_velocity_scale=(0.7, 1.6),
+    damping_per_torque=(0.0, 0.04),
+    stiction_per_torque=(0.0, 0.02),
+    stiffness_per_torque=(0.0, 0.08),
+    rotor_inertia=(0.0, 0.012),
+    kp_scale=(0.7, 1.5),
+    kd_scale=(0.4, 0.9),
+    action_scale_scale=(1.1, 1.7),
+    size_exponent_actuation=2.0,
+)
+
+
 def test_sampled_factors_fill_their_ranges_and_are_drawn_independently(
-    robot: RobotModel, samples: EmbodimentSample
+    robot: RobotModel,
 ) -> None:
-    """Each factor uses its whole documented range (a range taken from another setting, or a
-    narrowed one, would not), and factors of different links, joints and parameters are drawn
-    independently (|correlation| < 0.2 over 512 samples, whose noise is ~0.045).
+    """Under :data:`DISTINCT_CFG`, each factor lies in and uses its whole own range (a range taken
+    from another setting, or a narrowed one, would not), gains and torque limits scale with
+    ``s ** size_exponent_actuation``, and factors of different links, joints and parameters are
+    drawn independently (|correlation| < 0.2 over 512 samples, whose noise is ~0.045).
 
     Link inertias: the principal second moments of mass (``S_i = (I_j + I_k - I_i) / 2``) are
     scaled by size and mass and by a factor per axis, so the ratio of two axes' factors spans
     ``[lo / hi, hi / lo]`` (one factor for all three axes would keep each link's shape). Axis
     tilts are uniform in angle on ``[0, axis_tilt]`` (about an axis perpendicular to the
     joint's). Nominal positions and both joint-range ends move both ways."""
-    cfg, nom, s = RandomizationCfg(), robot.nominal, samples.size_scale
+    cfg, nom, default = DISTINCT_CFG, robot.nominal, RandomizationCfg()
+    # The premise: ranges apart from the defaults and from each other (those of magnitudes share
+    # their low end 0, so their high ends differ too), the exponent apart from the default.
+    cfg_ranges = [
+        (getattr(cfg, f.name), getattr(default, f.name))
+        for f in dataclasses.fields(RandomizationCfg)
+        if isinstance(getattr(default, f.name), tuple)
+    ]
+    assert all(own != nominal for own, nominal in cfg_ranges)
+    assert len({hi for (_, hi), _ in cfg_ranges}) == len(cfg_ranges)
+    assert cfg.size_exponent_actuation != default.size_exponent_actuation
+    samples = EmbodimentSampler(robot, cfg).sample(NUM_SAMPLES, torch.Generator().manual_seed(0))
+    s = samples.size_scale
+    act = s**cfg.size_exponent_actuation
 
     def second_moments(inertia: torch.Tensor) -> torch.Tensor:
         return (inertia.sum(-1, keepdim=True) - 2 * inertia) / 2
@@ -209,10 +252,10 @@ def test_sampled_factors_fill_their_ranges_and_are_drawn_independently(
         "trunk_com_offset": (offset[:, 0], (-cfg.trunk_com_offset, cfg.trunk_com_offset)),
         "link_com_offset": (offset[:, 1:], (-cfg.link_com_offset, cfg.link_com_offset)),
         "axis_tilt": (tilt, (0.0, cfg.axis_tilt)),
-        "kp_scale": (samples.kp / (nom["kp"] * s**3), cfg.kp_scale),
-        "kd_scale": (samples.kd / (nom["kd"] * s**3), cfg.kd_scale),
+        "kp_scale": (samples.kp / (nom["kp"] * act), cfg.kp_scale),
+        "kd_scale": (samples.kd / (nom["kd"] * act), cfg.kd_scale),
         "action_scale_scale": (samples.action_scale / nom["action_scale"], cfg.action_scale_scale),
-        "max_torque_scale": (samples.max_torque / (tau * s3), cfg.max_torque_scale),
+        "max_torque_scale": (samples.max_torque / (tau * act[:, None]), cfg.max_torque_scale),
         "max_velocity_scale": (samples.max_velocity / nom["max_velocity"], cfg.max_velocity_scale),
         "damping_per_torque": (samples.damping / tau, cfg.damping_per_torque),
         "stiction_per_torque": (samples.stiction / tau, cfg.stiction_per_torque),
@@ -221,6 +264,8 @@ def test_sampled_factors_fill_their_ranges_and_are_drawn_independently(
         "inertia_scale": (inertia, cfg.inertia_scale),
     }
     for name, (values, (lo, hi)) in ranges.items():
+        tol = 1e-9 * (hi - lo)
+        assert _in(values, lo - tol, hi + tol), name
         assert _fills(values, lo, hi), name
     lo, hi = cfg.inertia_scale
     assert _in(inertia, lo * (1 - 1e-9), hi * (1 + 1e-9))
@@ -241,8 +286,11 @@ def test_sampled_factors_fill_their_ranges_and_are_drawn_independently(
         "masses of two links": (mass[:, 1], mass[:, -1]),
         "damping and stiction": (samples.damping / tau, samples.stiction / tau),
         "stiction and stiffness": (samples.stiction / tau, samples.stiffness / tau),
-        "max torque and velocity": (samples.max_torque / (tau * s3), samples.max_velocity),
-        "kp and kd": (samples.kp / s**3, samples.kd / s**3),
+        "max torque and velocity": (
+            samples.max_torque / (tau * act[:, None]),
+            samples.max_velocity,
+        ),
+        "kp and kd": (samples.kp / act, samples.kd / act),
     }
     for name, (a, b) in pairs.items():
         assert abs(_corr(a, b)) < 0.2, name
@@ -317,6 +365,23 @@ def test_randomization_cfg_bad_range_raises(kwargs: dict) -> None:
     would only end every episode at its first step."""
     with pytest.raises(ValueError, match=next(iter(kwargs))):
         RandomizationCfg(**kwargs)
+
+
+def test_every_randomization_field_is_documented_with_its_default() -> None:
+    """The module docstring, where a user reads what each ``randomization.*`` key does, names
+    every field, and the range it shows for a field is that field's default."""
+    doc = randomization.__doc__
+    for f in dataclasses.fields(RandomizationCfg):
+        if f.name == "enabled":
+            continue
+        assert f"``{f.name}``" in doc, f.name
+        default = f.default  # a range (low, high), or a scalar bound
+        shown = (
+            f"U({default[0]:g}, {default[1]:g})" if isinstance(default, tuple) else f"{default:g}"
+        )
+        # The bracketed name follows its range within the same bullet.
+        bullet = next(b for b in doc.split("\n* ") if f"``{f.name}``" in b)
+        assert shown in bullet, (f.name, shown)
 
 
 # --- applying a sample ---------------------------------------------------------------------------
@@ -519,12 +584,3 @@ def test_non_model_fields_leave_model_fields_unchanged(robot: RobotModel, name: 
     a, b = base.model_fields(robot), sample.model_fields(robot)
     for field in a:
         assert torch.equal(a[field], b[field]), field
-
-
-def test_randomization_cfg_fields_documented() -> None:
-    """Every range of RandomizationCfg is a (low, high) pair or a non-negative magnitude."""
-    for f in dataclasses.fields(RandomizationCfg):
-        v = getattr(RandomizationCfg(), f.name)
-        assert isinstance(v, bool | float | tuple), f.name
-        if isinstance(v, tuple):
-            assert len(v) == 2 and v[0] <= v[1], f.name

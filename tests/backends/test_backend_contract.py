@@ -202,17 +202,16 @@ def test_backend_write_fields_persist_through_reset_and_steps(
 def test_backend_recompute_updates_subtreemass(
     make_backend: Callable[[], PhysicsBackend],
 ) -> None:
-    """recompute=True refreshes body_subtreemass after a body_mass write (that row only)."""
+    """recompute=True refreshes body_subtreemass after a body_mass write (that row only); every
+    backend reads body_subtreemass (no skip: a backend that cannot read it breaks the contract)."""
     sim = make_backend()
-    try:
-        sub_before = sim.read_field("body_subtreemass").clone()
-    except (KeyError, AttributeError, NotImplementedError) as err:
-        pytest.skip(f"{type(sim).__name__} cannot read body_subtreemass: {err}")
+    sub_before = sim.read_field("body_subtreemass").clone()
     mass = sim.read_field("body_mass").clone()
+    # Body 0 is the world: its subtree holds the whole scene.
+    torch.testing.assert_close(sub_before[:, 0], mass.sum(-1), rtol=1e-5, atol=1e-5)
     new = mass[:1] * 2.0
     sim.write_fields({"body_mass": new}, env_ids=torch.tensor([0]), recompute=True)
     sub = sim.read_field("body_subtreemass")
-    # Body 0 is the world: its subtree holds the whole scene.
     torch.testing.assert_close(sub[0, 0], new[0].sum(), rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(sub[1], sub_before[1])
 

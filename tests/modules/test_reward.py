@@ -121,7 +121,9 @@ def test_reward_scores_the_estimate_after_the_next_observation(env_factory, size
 
 
 def test_reward_in_chunks_equals_one_call(env_factory, sizes):
-    """Scoring the rollout in chunks of rows (max_batch) gives the one-call rewards."""
+    """Scoring the rollout in chunks of rows (max_batch) gives the one-call rewards, and the
+    identifier does run in chunks: several calls of at most max_batch samples, covering the
+    rollout's 5 x 4 samples once."""
     torch.manual_seed(0)
     identifier = make_identifier(**sizes["identifier"])
     actor = make_urma_actor(**sizes["actor"])
@@ -131,7 +133,18 @@ def test_reward_in_chunks_equals_one_call(env_factory, sizes):
     with torch.no_grad():
         rollout = env.rollout(4, TensorDictSequential(identifier, actor), break_when_any_done=False)
     whole = IdentificationReward(identifier)(rollout.clone())
-    chunked = IdentificationReward(identifier, max_batch=8)(rollout.clone())  # 2 rows per call
+    calls: list[int] = []
+
+    def spy(module: torch.nn.Module, args: tuple[TensorDict, ...]) -> None:
+        calls.append(args[0].batch_size.numel())
+
+    handle = identifier.register_forward_pre_hook(spy)
+    try:
+        chunked = IdentificationReward(identifier, max_batch=8)(rollout.clone())  # 2 rows per call
+    finally:
+        handle.remove()
+    assert rollout.batch_size == (5, 4)
+    assert len(calls) >= 2 and max(calls) <= 8 and sum(calls) == 5 * 4, calls
     for key in (("next", *K.PRED_JOINT), ("next", K.ID_REWARD)):
         torch.testing.assert_close(chunked[key], whole[key], rtol=1e-6, atol=1e-7)
 
@@ -160,7 +173,9 @@ def test_reward_writes_the_estimates_under_the_identifiers_keys(env_factory, siz
 def test_reward_without_the_identifiers_recurrent_state_is_a_clear_error(env_factory, sizes):
     """A rollout whose "next" lacks the identifier's recurrent state (a collector that never ran
     the identifier) raises, naming the key, instead of restarting the GRU from zeros; without
-    the episode-start flag alone (no InitTracker) it still scores."""
+    the episode-start flag alone (no InitTracker) it scores as with the flag, which is never set
+    under "next" (no step of a rollout starts an episode there): the GRU continues from the
+    stored state."""
     torch.manual_seed(0)
     identifier = make_identifier(**sizes["identifier"])
     env = env_factory(identifier.make_tensordict_primer(), episode_len=3)
@@ -173,6 +188,10 @@ def test_reward_without_the_identifiers_recurrent_state_is_a_clear_error(env_fac
     without_state.get("next").exclude(*hidden, inplace=True)
     with pytest.raises(KeyError, match="lacks the identifier's inputs"):
         IdentificationReward(identifier)(without_state)
+    assert not rollout["next", K.IS_INIT].any()
+    full = IdentificationReward(identifier)(rollout.clone())
     without_flag = rollout.clone()
     without_flag.get("next").exclude(K.IS_INIT, inplace=True)
-    IdentificationReward(identifier)(without_flag)
+    scored = IdentificationReward(identifier)(without_flag)
+    for key in (("next", *K.PRED_JOINT), ("next", *K.PRED_GENERAL), ("next", K.ID_REWARD)):
+        torch.testing.assert_close(scored[key], full[key], rtol=0, atol=0)

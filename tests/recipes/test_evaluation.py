@@ -17,6 +17,7 @@ from activeid.checkpoint import save_checkpoint
 from activeid.config import load_cfg
 from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
 from activeid.evaluation import EvalResult, write_report
+from activeid.robots.builder import CONTROL_DT
 from activeid.training import ActiveIdTrainer, chirp_phase
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -105,7 +106,8 @@ def test_a_method_is_evaluated_on_held_out_embodiments_with_its_own_actions(
 
 def test_passive_excitations_hold_random_and_sine(trainer: ActiveIdTrainer) -> None:
     """hold: zero actions; random: uniform over [-1, 1]; sine: amplitude 0.5 with a phase per
-    joint."""
+    joint, ``0.5 sin(chirp_phase(t) + phase)`` at the step count's time ``t``: at step 7 the
+    chirp has moved on from step 0."""
     td = trainer.carry
     n, j = trainer.base_env.num_envs, trainer.base_env.max_joints
     trainer.actions = "hold"
@@ -114,10 +116,20 @@ def test_passive_excitations_hold_random_and_sine(trainer: ActiveIdTrainer) -> N
     a = torch.cat([trainer._passive_action(td) for _ in range(50)])
     assert a.min() < -0.9 and a.max() > 0.9 and abs(float(a.mean())) < 0.1
     trainer.actions = "sine"
+    start = td.clone().set(keys.STEP_COUNT, torch.zeros_like(td[keys.STEP_COUNT]))
     later = td.clone().set(keys.STEP_COUNT, torch.full_like(td[keys.STEP_COUNT], 7))
-    s = trainer._passive_action(later)
+    s0, s = trainer._passive_action(start), trainer._passive_action(later)
     assert s.shape == (n, j) and s.abs().max() <= 0.5
     assert s[0].unique().numel() == j
+    joint_phase = trainer._sine_phase
+    torch.testing.assert_close(s0, (0.5 * torch.sin(joint_phase)).expand(n, j))
+    cfg = trainer.cfg
+    phase = chirp_phase(
+        torch.tensor(7 * CONTROL_DT), cfg.eval.sine_frequency_hz, cfg.env.episode_length_s
+    )
+    assert float(phase) > 0.05
+    torch.testing.assert_close(s, (0.5 * torch.sin(phase + joint_phase)).expand(n, j))
+    assert float((s - s0).abs().max()) > 0.01
 
 
 def test_the_sine_chirp_sweeps_from_a_fifth_to_twice_its_base_frequency() -> None:

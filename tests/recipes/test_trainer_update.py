@@ -48,8 +48,11 @@ def _scored_rollout(trainer: ActiveIdTrainer) -> tuple[TensorDictBase, torch.Ten
 def test_the_policy_reward_is_the_env_reward_plus_r_id(
     make_trainer: Callable[..., ActiveIdTrainer],
 ) -> None:
-    trainer = make_trainer()
+    """With an alive reward of 1 (an env reward that is not zero, so that replacing it by r_id
+    shows), the policy's reward is the env's reward plus r_id, and r_id lies in (0, 1]."""
+    trainer = make_trainer("env.alive_reward=1.0")
     batch, env_reward = _scored_rollout(trainer)
+    assert (env_reward != 0).any()
     r_id = batch["next", keys.ID_REWARD]
     assert (r_id > 0).all() and (r_id <= 1).all()
     torch.testing.assert_close(batch["next", keys.REWARD], env_reward + r_id)
@@ -147,11 +150,44 @@ def test_identification_coef_scales_the_identifiers_step(
     assert moved_id == (coef > 0) and moved_actor
 
 
+def test_identification_coef_scales_the_identifiers_gradient(
+    make_trainer: Callable[..., ActiveIdTrainer],
+) -> None:
+    """The identifier's gradient is the coefficient times that of its loss: in one update of one
+    minibatch (no clipping: max_grad_norm 1e9) the logged identifier gradient norm at 0.5 is
+    half that at 1, on the same rollout, while the actor's is the same."""
+    single = ("loss.ppo_epochs=1", "loss.num_minibatches=1", "optim.max_grad_norm=1e9")
+    metrics = {
+        coef: make_trainer(f"loss.identification_coef={coef}", *single).iteration_step()
+        for coef in (0.5, 1.0)
+    }
+    half, full = metrics[0.5], metrics[1.0]
+    assert full["grad_norm_identifier"] > 0
+    assert half["grad_norm_identifier"] == pytest.approx(
+        0.5 * full["grad_norm_identifier"], rel=1e-4
+    )
+    assert half["grad_norm_actor"] == pytest.approx(full["grad_norm_actor"], rel=1e-4)
+
+
 def test_ppo_settings_reach_the_loss(make_trainer: Callable[..., ActiveIdTrainer]) -> None:
-    trainer = make_trainer("loss.clip_epsilon=0.3", "loss.normalize_advantage=false")
-    assert float(trainer.ppo_loss.clip_epsilon) == pytest.approx(0.3)
-    assert trainer.ppo_loss.normalize_advantage is False
-    assert make_trainer().ppo_loss.normalize_advantage is True
+    """The clip range, advantage normalization and the entropy and critic coefficients of the
+    config (none at its default) are the PPO loss module's; the entropy bonus is on only for a
+    positive entropy coefficient (the default is 0)."""
+    trainer = make_trainer(
+        "loss.clip_epsilon=0.3",
+        "loss.normalize_advantage=false",
+        "loss.entropy_coef=0.02",
+        "loss.critic_coef=0.7",
+    )
+    loss = trainer.ppo_loss
+    assert float(loss.clip_epsilon) == pytest.approx(0.3)
+    assert loss.normalize_advantage is False
+    assert float(loss.entropy_coeff) == pytest.approx(0.02)
+    assert float(loss.critic_coeff) == pytest.approx(0.7)
+    assert loss.entropy_bonus is True
+    default = make_trainer().ppo_loss
+    assert default.normalize_advantage is True and default.entropy_bonus is False
+    assert float(default.critic_coeff) == pytest.approx(1.0)
 
 
 def test_steps_per_s_counts_the_whole_iteration(
