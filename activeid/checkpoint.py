@@ -76,6 +76,10 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
             than tensors and plain values).
     """
     path = Path(path)
+    if path.is_dir():
+        raise FileNotFoundError(
+            f"{path} is a folder, not a checkpoint file (a run's is {path / 'checkpoint.pt'})"
+        )
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
@@ -84,6 +88,20 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"{path} is not a checkpoint ({type(err).__name__})") from err
     if not isinstance(state, dict):
         raise ValueError(f"{path} is not a checkpoint (it holds a {type(state).__name__})")
+    return state
+
+
+def load_run_checkpoint(path: str | Path) -> dict[str, Any]:
+    """:func:`load_checkpoint` of a file the recipe wrote: one that holds its run's configuration
+    (``"config"``), which resuming and evaluating start from.
+
+    Raises:
+        FileNotFoundError: As :func:`load_checkpoint`.
+        ValueError: As :func:`load_checkpoint`, and for a checkpoint without a configuration.
+    """
+    state = load_checkpoint(path)
+    if "config" not in state:
+        raise ValueError(f"{path} is not a checkpoint of this recipe (it holds no configuration)")
     return state
 
 

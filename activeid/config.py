@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import difflib
 import importlib.util
+import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+import yaml
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -168,7 +170,8 @@ class MjcfRobotCfg:
     trunk: str = ""
     """The free-floating root body ('': the body of the file's only free joint)."""
     foot_geoms: list[str] = field(default_factory=list)
-    """Names of the foot collision geoms."""
+    """Names of the foot collision geoms (optional: marked as feet for terms of one's own; the
+    env's terms do not read them)."""
     kp: float = 40.0
     kd: float = 1.0
     action_scale: float = 0.5
@@ -224,14 +227,30 @@ class ExperimentCfg:
 
 def _dotlist(argv: list[str]) -> DictConfig:
     """``key=value`` items as a config; ``robots=go2`` or ``robots=go2,g1`` (no brackets) read as
-    the list they mean."""
-    items = []
+    the list they mean, and ``key=`` (nothing after the ``=``) as the empty string.
+
+    Raises:
+        ConfigError: For an item without ``=`` or a value that is not YAML (a list split by the
+            shell at a space: ``robots=[go2,`` and ``g1]``).
+    """
+    parts = []
     for item in argv:
-        key, _, value = item.partition("=")
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise ConfigError(
+                f"{item!r} is not a key=value item (a shell splits at spaces: write a list as "
+                "robots=[go2,g1], or quote the item)"
+            )
         if key == "robots" and value and not value.startswith("["):
-            item = f"robots=[{value}]"
-        items.append(item)
-    return OmegaConf.from_dotlist(items)
+            value = f"[{value}]"
+        try:
+            parts.append(OmegaConf.from_dotlist([f"{key}={value or chr(39) * 2}"]))
+        except yaml.YAMLError as err:
+            raise ConfigError(
+                f"{item}: not a value ({' '.join(str(err).split(chr(10))[0].split())}); a shell "
+                "splits at spaces: write a list as robots=[go2,g1], or quote the item"
+            ) from err
+    return OmegaConf.merge(*parts) if parts else OmegaConf.create()
 
 
 def _one_line(err: Exception) -> str:
@@ -240,17 +259,46 @@ def _one_line(err: Exception) -> str:
     return f"{key}: {message}" if key and key not in message else message
 
 
+def _non_finite(node: Any, prefix: str = "") -> str | None:  # noqa: ANN401
+    """The first ``key=value`` of ``node`` (a config container) whose value is a NaN or infinite
+    float, or None."""
+    items = node.items() if isinstance(node, dict) else enumerate(node)
+    for key, value in items:
+        name = f"{prefix}.{key}" if isinstance(node, dict) else f"{prefix}[{key}]"
+        if isinstance(value, (dict, list)):
+            found = _non_finite(value, name.lstrip("."))
+            if found:
+                return found
+        elif isinstance(value, float) and not math.isfinite(value):
+            return f"{name.lstrip('.')}={value}"
+    return None
+
+
 def validate(cfg: DictConfig) -> None:
     """Check values that types alone cannot (raises :class:`ConfigError`)."""
     from activeid.robots import ROBOT_NAMES
+
+    # A NaN or infinite setting (NaN rewards, an infinite temperature) would not stop a run: it
+    # would only train nothing.
+    bad = _non_finite(OmegaConf.to_container(cfg, resolve=True))
+    if bad:
+        raise ConfigError(f"{bad} must be a finite number")
 
     if cfg.backend not in BACKENDS:
         raise ConfigError(
             f"backend={cfg.backend!r} is not valid; choose one of: {', '.join(BACKENDS)}"
         )
-    if str(cfg.device).startswith("cuda"):
-        import torch
+    import torch
 
+    try:
+        device = torch.device(cfg.device)
+    except RuntimeError as err:
+        raise ConfigError(
+            f"device={cfg.device!r} is not a torch device: use cpu, cuda or cuda:N"
+        ) from err
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device={cfg.device} is not supported: use cpu, cuda or cuda:N")
+    if device.type == "cuda":
         if not torch.cuda.is_available():
             raise ConfigError(
                 f"device={cfg.device} but CUDA is not available here; pass device=cpu "

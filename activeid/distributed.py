@@ -68,7 +68,7 @@ NCCL_ENV = {
 #: Seed offset between ranks (a prime much larger than any seed sweep), see :func:`rank_seed`.
 RANK_SEED_STRIDE = 1_000_003
 #: Metrics that are counts: summed over ranks (all others are averaged).
-SUMMED_METRICS = ("nan_resets", "overflow_resets")
+SUMMED_METRICS = ("nan_resets", "overflow_resets", "nonfinite_actions")
 
 _device: torch.device | None = None
 

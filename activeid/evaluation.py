@@ -216,7 +216,9 @@ def write_figure(results: list[EvalResult], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     robots = results[0].robot_names
-    fig, axes = plt.subplots(2, len(robots), figsize=(4.2 * len(robots), 7), squeeze=False)
+    # At least ~7 inches wide: the title must fit above a single robot's column too.
+    width_in = max(4.2 * len(robots), 7.0)
+    fig, axes = plt.subplots(2, len(robots), figsize=(width_in, 7), squeeze=False)
     width = 0.8 / len(results)
     for col, robot in enumerate(robots):
         for row, fields in enumerate((PAPER_JOINT, PAPER_GENERAL)):
@@ -241,7 +243,7 @@ def write_figure(results: list[EvalResult], path: Path) -> None:
             ax.set_title(f"{robot}: {'joint-level' if row == 0 else 'general'}")
             if row == 0 and col == 0:
                 ax.legend(fontsize=7)
-    fig.suptitle("Identification error at the end of the episode (held-out embodiments)")
+    fig.suptitle("Identification error at the end of the episode (held-out embodiments)", wrap=True)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

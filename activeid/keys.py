@@ -58,7 +58,9 @@ GT_INERTIA = (GROUND_TRUTH, "inertia")
 ROBOT_ID = "robot_id"
 """``(N,)`` int64: index of the env's robot in the env's robot list."""
 ACTION = "action"
-"""``(N, J)`` float in [-1, 1]: normalized joint targets; padded joints are ignored."""
+"""``(N, J)`` float in [-1, 1]: normalized joint targets; padded joints are ignored, values outside
+[-1, 1] clipped, and non-finite values (NaN, inf) replaced by 0, so that a diverged policy cannot
+make the simulation diverge (the recipe counts them: metric ``nonfinite_actions``)."""
 REWARD = "reward"
 """``(N, 1)`` float: the env's own reward (0 or an alive term; r_id is computed outside)."""
 DONE = "done"

@@ -394,6 +394,7 @@ class ActiveIdTrainer:
 
         torch.manual_seed(cfg.seed)
         self.cfg = cfg
+        self._warned_nonfinite_actions = False
         self.rank, self.world_size = distributed.rank(), distributed.world_size()
         self.device = distributed.device(cfg.device)
         if self.device.type == "cuda":
@@ -837,6 +838,8 @@ class ActiveIdTrainer:
                 "terminated_fraction": float(nxt.get(keys.TERMINATED).float().mean()),
                 "nan_resets": float(nxt.get(keys.NAN_RESETS).sum()),
                 "overflow_resets": float(nxt.get(keys.OVERFLOW_RESETS).sum()),
+                # The env zeroes non-finite actions (the run goes on): a diverged policy shows.
+                "nonfinite_actions": float((~torch.isfinite(batch.get(keys.ACTION))).sum()),
                 "lr": lr,
                 # The whole iteration: collection, r_id and the errors, update.
                 "steps_per_s": self.frames_per_iteration / max(t_end - t0, 1e-9),
@@ -845,6 +848,14 @@ class ActiveIdTrainer:
             }
         )
         metrics.update(errors)
+        if metrics["nonfinite_actions"] and not self._warned_nonfinite_actions:
+            self._warned_nonfinite_actions = True
+            warnings.warn(
+                f"iteration {self.iteration}: the policy gave {metrics['nonfinite_actions']:.0f} "
+                "non-finite action entries, which the env replaced by 0: its parameters or inputs "
+                "may have diverged (metric nonfinite_actions; this warning is shown once)",
+                stacklevel=2,
+            )
         if self.device.type == "cuda":  # to plot: memory must stay flat over a long run
             metrics["gpu_memory_gib"] = torch.cuda.memory_allocated(self.device) / 2**30
             metrics["gpu_peak_memory_gib"] = torch.cuda.max_memory_allocated(self.device) / 2**30

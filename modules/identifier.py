@@ -46,7 +46,14 @@ from activeid.descriptions import (
 )
 
 from .batching import run_joint_groups
-from .urma import JointDecoder, JointEncoder, KeySet, mlp
+from .urma import (
+    JointDecoder,
+    JointEncoder,
+    KeySet,
+    check_input_widths,
+    input_widths,
+    mlp,
+)
 
 __all__ = [
     "IdentificationNet",
@@ -115,6 +122,9 @@ class _Encoder(nn.Module):
             state_in_attention,
             tau_min,
         )
+        self.widths = input_widths(
+            joint_description_dim, joint_state_dim, general_state_dim, general_description_dim
+        )
         in_dim = self.joints.output_dim + general_state_dim + general_description_dim
         # Linear -> LayerNorm -> ELU, as the GRU input layer of the author's PPO-GRU.
         self.embed = mlp(in_dim, (), embed_dim, out_gain=2.0**0.5)
@@ -129,6 +139,7 @@ class _Encoder(nn.Module):
         general_description: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         args = (joint_description, joint_state, joint_mask, general_state, general_description)
+        check_input_widths("IdentificationNet", self.widths, args)
         grouped = run_joint_groups(self.forward, joint_mask, args, (0, 1, 2), (None, 0.0))
         if grouped is not None:
             return grouped
@@ -201,7 +212,14 @@ class _ResetHidden(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         hidden = tensordict.get(self.hidden_key, None)
         is_init = tensordict.get(K.IS_INIT, None)
-        if hidden is not None and is_init is not None:
+        if is_init is None:  # the GRU needs it too: say how to get it
+            raise KeyError(
+                f"the identifier's input has no {K.IS_INIT!r} entry, which says where episodes "
+                "start (the GRU state restarts there): step the env inside a TransformedEnv with "
+                "torchrl.envs.InitTracker() and the identifier's make_tensordict_primer(); the "
+                f"input holds {sorted(map(str, tensordict.keys()))}"
+            )
+        if hidden is not None:
             reset = is_init.reshape(*is_init.shape[:-1], 1, 1)
             tensordict.set(self.hidden_key, torch.where(reset, 0.0, hidden))
         return tensordict

@@ -124,6 +124,38 @@ def mlp(
     return nn.Sequential(*layers)
 
 
+def input_widths(
+    joint_description_dim: int,
+    joint_state_dim: int,
+    general_state_dim: int,
+    general_description_dim: int,
+) -> dict[str, int]:
+    """The last-dimension widths a URMA network was built for, by input (in its ``forward``'s
+    order; the joint mask has none), for :func:`check_input_widths`."""
+    return {
+        "joint_description": joint_description_dim,
+        "joint_state": joint_state_dim,
+        "joint_mask": 0,
+        "general_state": general_state_dim,
+        "general_description": general_description_dim,
+    }
+
+
+def check_input_widths(
+    owner: str, widths: dict[str, int], inputs: Sequence[torch.Tensor | None]
+) -> None:
+    """A ValueError naming the first input (of ``inputs``, in :func:`input_widths`' order) whose
+    last dimension is not the width ``owner`` was built for, and the argument that sets it: a
+    matrix-product shape error deep inside the network would name neither."""
+    for (name, width), tensor in zip(widths.items(), inputs, strict=False):
+        if width and tensor is not None and tensor.shape[-1] != width:
+            raise ValueError(
+                f"{owner} was built for {name} of width {width} ({name}_dim={width}), but its "
+                f"{name} input has shape {tuple(tensor.shape)}: build it with "
+                f"{name}_dim={tensor.shape[-1]}, or check which entry is read as {name}"
+            )
+
+
 class JointEncoder(nn.Module):
     """URMA joint encoder: attention over latent slots, pooled over the joints that exist.
 
@@ -354,6 +386,9 @@ class URMA(nn.Module):
             state_in_attention,
             tau_min,
         )
+        self.widths = input_widths(
+            joint_description_dim, joint_state_dim, general_state_dim, general_description_dim
+        )
         core_in = self.encoder.output_dim + general_state_dim + general_description_dim
         self.core = mlp(core_in, core_hidden, core_dim)
         self.decoder = JointDecoder(
@@ -386,6 +421,7 @@ class URMA(nn.Module):
             joints).
         """
         args = (joint_description, joint_state, joint_mask, general_state, general_description)
+        check_input_widths("URMA", self.widths, args)
         grouped = run_joint_groups(self.forward, joint_mask, args, (0, 1, 2), (0.0, 1.0))
         if grouped is not None:
             return grouped
@@ -448,6 +484,12 @@ class URMACritic(nn.Module):
             state_in_attention,
             tau_min,
         )
+        self.widths = input_widths(
+            joint_description_dim, joint_state_dim, general_state_dim, general_description_dim
+        )
+        # The true descriptions, when read, have the nominal ones' widths.
+        self.widths["true_joint_description"] = joint_description_dim
+        self.widths["true_general_description"] = general_description_dim
         core_in = self.encoder.output_dim + general_state_dim + factor * general_description_dim
         self.value = mlp(core_in, core_hidden, 1)
 
@@ -484,6 +526,7 @@ class URMACritic(nn.Module):
             true_joint_description,
             true_general_description,
         )
+        check_input_widths("URMACritic", self.widths, args)
         grouped = run_joint_groups(self.forward, joint_mask, args, (0, 1, 2, 5), (None,))
         if grouped is not None:
             return grouped

@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from activeid.checkpoint import load_checkpoint
+from activeid.checkpoint import load_run_checkpoint
 from activeid.config import ConfigError, saved_cfg
 from activeid.evaluation import METHODS, evaluate_method, train_baseline, write_figure, write_report
 from activeid.training import ActiveIdTrainer, release_memory
@@ -34,7 +34,7 @@ def main(argv: list[str]) -> int:
         )
         return 2
     try:
-        state = load_checkpoint(extra["checkpoint"])
+        state = load_run_checkpoint(extra["checkpoint"])
         cfg = saved_cfg(state["config"], rest)
     except (ConfigError, FileNotFoundError, Exception) as err:  # one line, no traceback wall
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr)

@@ -27,13 +27,14 @@ from __future__ import annotations
 import itertools
 import signal
 import sys
+import tempfile
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from activeid import distributed
-from activeid.checkpoint import StopRequest, load_checkpoint, save_checkpoint
+from activeid.checkpoint import StopRequest, load_run_checkpoint, save_checkpoint
 from activeid.config import ConfigError, changed_keys, load_cfg, saved_cfg
 from activeid.robots.builder import RobotModelError
 from activeid.training import ActiveIdTrainer
@@ -67,6 +68,8 @@ def main(argv: list[str]) -> int:
         trainer = ActiveIdTrainer(cfg)
         if state is not None:
             _restore(trainer, state, resume)
+        if claim is not None and claim.note:  # only for a run that starts
+            print(claim.note)
     except BaseException as err:
         if claim is not None:  # nothing is written for a run that does not start
             claim.release()
@@ -86,12 +89,9 @@ def main(argv: list[str]) -> int:
 def _load_resumable(path: str) -> dict:
     """The checkpoint at ``path``, or a one-line :class:`ConfigError`."""
     try:
-        state = load_checkpoint(path)
+        return load_run_checkpoint(path)
     except (FileNotFoundError, ValueError) as err:
         raise ConfigError(f"resume={path}: {err}") from err
-    if "config" not in state:
-        raise ConfigError(f"resume={path} is not a checkpoint of this recipe (no config)")
-    return state
 
 
 #: Settings a resumed run keeps from its checkpoint, and why.
@@ -160,6 +160,8 @@ class _FolderClaim:
     def __init__(self, claim_file: Path, created: list[Path]) -> None:
         self.claim_file = claim_file
         self.created = created
+        #: What to tell once the run starts (that it took another name), or None.
+        self.note: str | None = None
 
     def release(self) -> None:
         """Give the folder back (the run did not start): the claim file and the empty folders
@@ -184,6 +186,32 @@ def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim]:
             f"checkpoint_path={cfg.checkpoint_path} already exists and a new run would overwrite "
             f"it: continue that run with resume={cfg.checkpoint_path}, or choose another path"
         )
+    if cfg.checkpoint_path:  # found now, not at the first checkpoint after hours of training
+        _check_writable(Path(cfg.checkpoint_path).parent, "checkpoint_path", cfg.checkpoint_path)
+    try:
+        return _claim_free_folder(cfg)
+    except OSError as err:
+        raise ConfigError(
+            f"logger.log_dir={cfg.logger.log_dir}: cannot create the run's folder there "
+            f"({err.strerror or type(err).__name__}); choose another logger.log_dir"
+        ) from err
+
+
+def _check_writable(folder: Path, key: str, value: str) -> None:
+    """A :class:`ConfigError` unless files can be created in ``folder`` (made if missing)."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as err:
+        raise ConfigError(
+            f"{key}={value}: cannot write in {folder} ({err.strerror or type(err).__name__})"
+        ) from err
+
+
+def _claim_free_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim]:
+    """:func:`_in_a_fresh_folder`'s search and claim (``OSError`` where the log folder cannot be
+    made or written)."""
     root, name = Path(cfg.logger.log_dir), cfg.logger.exp_name
     for k in itertools.count():
         free = name if k == 0 else f"{name}_{k}"
@@ -200,10 +228,11 @@ def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim]:
         if all(p == claim_file for p in folder.iterdir()):
             break
         claim_file.unlink()  # the folder holds files of something else
+    claim = _FolderClaim(claim_file, missing)
     if free != name:
-        print(f"note: {root / name} holds another run; this one writes to {folder}")
+        claim.note = f"note: {root / name} holds another run; this one writes to {folder}"
         cfg = OmegaConf.merge(cfg, {"logger": {"exp_name": free}})
-    return cfg, _FolderClaim(claim_file, missing)
+    return cfg, claim
 
 
 def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:

@@ -256,6 +256,14 @@ class LeggedEnv(EnvBase):
         from activeid.backends import get_backend
 
         cfg = cfg or EnvCfg()
+        try:
+            torch.device(device)
+        except (RuntimeError, TypeError) as err:
+            raise ValueError(
+                f"device={device!r} is not a torch device: use 'cpu' or 'cuda'"
+            ) from err
+        if seed is not None and not isinstance(seed, numbers.Integral):
+            raise TypeError(f"seed={seed!r} must be an int (or None: a fresh seed)")
         if torch.device(device).type == "cuda" and not torch.cuda.is_available():
             raise RuntimeError(
                 f"device={device!r} was asked for but CUDA is not available (torch "

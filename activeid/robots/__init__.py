@@ -31,7 +31,9 @@ def get_robot(
         name: A registered name (see :data:`ROBOT_NAMES`) or a path ending in ``.xml``.
         trunk: MJCF robots only: the free-floating root body. Inferred when the file has exactly
             one body with a free joint.
-        foot_geoms: MJCF robots only: names of the foot collision geoms.
+        foot_geoms: MJCF robots only: names of the foot collision geoms (optional; checked and
+            marked as feet in :attr:`RobotModel.foot_geoms` for terms of one's own, e.g. a
+            foot-contact reward; the env's own terms do not read them).
         kp: MJCF robots only: nominal PD stiffness (N m/rad).
         kd: MJCF robots only: nominal PD damping (N m s/rad).
         action_scale: MJCF robots only: nominal action scale (rad).

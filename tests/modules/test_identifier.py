@@ -212,3 +212,21 @@ def test_descriptions_repeated_over_time_give_the_same_predictions(
     torch.testing.assert_close(general_v, general_c, rtol=1e-5, atol=1e-6)
     for a, b in zip(grads_v, grads_c, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_inputs_of_another_width_and_a_missing_is_init_are_named(obs_factory, sizes):
+    """An input whose width is not the one the net was built for is a ValueError naming the
+    input and the constructor argument (not a matrix-product shape error deep inside); input
+    without ``is_init`` says which transform provides it."""
+    td = obs_factory([3, 5], 5)
+    narrow = _net(sizes, joint_description_dim=20)
+    with pytest.raises(ValueError, match=r"joint_description of width 20 .*build it with "):
+        narrow(td.clone())
+    urma = make_urma_actor(**sizes["actor"], joint_state_dim=3).module[0].module
+    with pytest.raises(ValueError, match="URMA was built for joint_state of width 3"):
+        urma(*(td.get(k) for k in (K.NOMINAL_JOINT_DESCRIPTION, *_URMA_STATE_KEYS)))
+    with pytest.raises(KeyError, match="InitTracker"):
+        _net(sizes)(td.exclude(K.IS_INIT))
+
+
+_URMA_STATE_KEYS = (K.JOINT_STATE, K.JOINT_MASK, K.GENERAL_STATE, K.NOMINAL_GENERAL_DESCRIPTION)

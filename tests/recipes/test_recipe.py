@@ -597,7 +597,7 @@ def test_each_network_is_clipped_by_its_own_gradient_norm():
         ("loss.clip_epsilon=0", "loss.clip_epsilon=0.0 must be > 0"),
         ("loss.entropy_coef=-5", "loss.entropy_coef=-5.0 must be >= 0"),
         ("optim.max_grad_norm=-1", "optim.max_grad_norm=-1.0 must be > 0"),
-        ("optim.lr=nan", "optim.lr=nan must be > 0"),
+        ("optim.lr=nan", "optim.lr=nan must be a finite number"),
         ("reward.temperature=0", "reward.temperature=0.0 must be > 0"),
         ("collector.run_iterations=-3", "collector.run_iterations=-3 must be >= 0"),
         ("env.episode_length_s=-1", "env.episode_length_s=-1.0 must be >= 0.02"),
@@ -607,9 +607,18 @@ def test_each_network_is_clipped_by_its_own_gradient_norm():
         ("robots=[GO2]", "did you mean go2?"),
         ("robots=[/a/robot.xml,/b/robot.xml]", "two robots named robot"),
         ("mjcf.spot.trunk=body", "mjcf.spot: robots has no MJCF file spot.xml"),
+        ("env.alive_reward=nan", "env.alive_reward=nan must be a finite number"),
+        ("reward.temperature=inf", "reward.temperature=inf must be a finite number"),
+        ("device=gpu", "device='gpu' is not a torch device"),
+        ("device=mps", "device=mps is not supported"),
+        ("robots=[go2,", "robots=[go2,: not a value"),
+        ("g1]", "'g1]' is not a key=value item"),
     ],
 )
 def test_values_out_of_range_are_config_errors(item: str, message: str) -> None:
+    """Values the types allow but a run cannot use, and items a shell split at a space, are
+    one-line errors naming the item (NaN and infinite settings would not stop a run: it would
+    train nothing)."""
     with pytest.raises(ConfigError) as err:
         load_cfg(CONFIG, [item])
     assert message in str(err.value)
@@ -618,6 +627,12 @@ def test_values_out_of_range_are_config_errors(item: str, message: str) -> None:
 def test_robots_may_be_given_without_brackets() -> None:
     assert list(load_cfg(CONFIG, ["robots=go2"]).robots) == ["go2"]
     assert list(load_cfg(CONFIG, ["robots=go2,t1"]).robots) == ["go2", "t1"]
+
+
+def test_an_item_with_nothing_after_the_equals_sign_is_the_empty_string() -> None:
+    """``logger.backend=`` (what a shell leaves of ``logger.backend=''``) turns logging off."""
+    assert load_cfg(CONFIG, ["logger.backend="]).logger.backend == ""
+    assert load_cfg(CONFIG, ["logger.backend=csv"]).logger.backend == "csv"
 
 
 def test_env_rejects_out_of_range_options() -> None:

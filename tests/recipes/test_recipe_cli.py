@@ -43,6 +43,9 @@ def test_help_prints_the_usage(recipe: ModuleType, capsys: pytest.CaptureFixture
         ("robots=[{tmp}/broken.xml]", "robot error: could not load MJCF file"),
         ("loss.gamma=1.5", "loss.gamma=1.5 must be in (0, 1]"),
         ("env.episode_length_s=0", "env.episode_length_s=0.0 must be"),
+        ("logger.log_dir={tmp}/notes.txt/runs", "cannot create the run's folder there"),
+        ("checkpoint_path={tmp}/notes.txt/c.pt", "checkpoint_path={tmp}/notes.txt/c.pt: cannot"),
+        ("resume={tmp}", "is a folder, not a checkpoint file"),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(
@@ -60,8 +63,22 @@ def test_bad_input_is_one_line_and_writes_nothing(
         [*TINY, *small_networks, f"logger.log_dir={runs}", item.format(tmp=tmp_path)]
     )
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
-    assert code == 2 and len(lines) == 1 and message in lines[0], lines
+    assert code == 2 and len(lines) == 1 and message.format(tmp=tmp_path) in lines[0], lines
     assert not runs.exists()
+
+
+def test_a_run_that_does_not_start_says_nothing_of_the_folder_it_would_have_taken(
+    small_networks: list[str], recipe: ModuleType, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """The note that a run takes another folder name comes once the run starts: a run stopped by
+    bad input prints only its error."""
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.yaml").write_text("another run's")
+    args = [*TINY, *small_networks, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
+    assert recipe.main([*args, f"robots=[{tmp_path}/missing.xml]"]) == 2
+    out = capsys.readouterr()
+    assert "note:" not in out.out and "robot error" in out.err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 
 def test_new_runs_take_fresh_folders_and_resume_takes_the_checkpoints_config(

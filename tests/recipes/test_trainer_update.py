@@ -4,6 +4,7 @@ learning rate Adam steps with, the identification coefficient and the PPO settin
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -208,3 +209,23 @@ def test_steps_per_s_counts_the_whole_iteration(
     monkeypatch.setattr(trainer, "robot_errors", slow_errors)
     metrics = trainer.iteration_step()
     assert metrics["steps_per_s"] == pytest.approx(trainer.frames_per_iteration / 100.0)
+
+
+def test_nonfinite_actions_are_counted_and_warned_of_once(
+    make_trainer: Callable[..., ActiveIdTrainer],
+) -> None:
+    """A policy whose output went non-finite does not stop the run (the env zeroes its actions),
+    but the iteration's metrics count the non-finite action entries and the first such iteration
+    warns; a healthy policy counts none."""
+    trainer = make_trainer("loss.ppo_epochs=1")
+    assert trainer.iteration_step()["nonfinite_actions"] == 0
+    with torch.no_grad():
+        for p in trainer.actor.parameters():
+            p.fill_(float("nan"))
+    with pytest.warns(UserWarning, match="non-finite action entries"):
+        first = trainer.iteration_step()
+    n, t = trainer.cfg.env.num_envs, trainer.cfg.collector.rollout_steps
+    assert first["nonfinite_actions"] > 0 and first["nonfinite_actions"] <= n * t * 29
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # shown once: a second warning would raise here
+        assert trainer.iteration_step()["nonfinite_actions"] > 0
