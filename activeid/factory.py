@@ -29,11 +29,18 @@ def make_env(
     Args:
         backend: ``"mujoco"`` (CPU MuJoCo) or ``"warp"`` (MuJoCo-Warp).
         robots: Registered robot names, MJCF paths or :class:`~activeid.robots.RobotSpec` objects
-            (``get_robot(path, foot_geoms=...)``: an MJCF file with its options), or one of them;
-            envs are split among them.
+            (``get_robot(path, max_torque=...)``: an MJCF file with its options), or one of them;
+            envs are split among them. Several robots belong in one env: its joint-wise tensors
+            are padded to the largest robot's joint count (with the joint mask), while envs of
+            one robot each have different shapes, which TorchRL's ``SerialEnv``/``ParallelEnv``
+            and ``torch.cat`` cannot stack.
         num_envs: Total number of envs.
         device: Torch device (``"cuda"`` for warp on a GPU).
-        seed: Seed of the env's generator (None: a fresh one from the operating system).
+        seed: Seed of the env's generator (None: a fresh one from the operating system). Envs
+            built with the same seed sample the same embodiments: inside a ``SerialEnv`` or
+            ``ParallelEnv``, call the batched env's ``set_seed`` (TorchRL gives each worker its
+            own seed) before building a collector on it, as a collector resets its env when it
+            is built (its first episodes keep the seed the env had then).
         randomization: Randomization ranges (a :class:`RandomizationCfg` or a dict of its fields).
         backend_options: Extra keyword arguments for the backend constructor.
         **env_options: Other :class:`EnvCfg` fields (``episode_length_s``, ``alive_reward``, ...).

@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
@@ -139,6 +139,9 @@ class IdentificationLoss(LossModule):
             true_joint: ``(N, T, J, Dj)`` normalized true joint description.
             true_general: ``(N, T, Dg)`` normalized true general description.
             joint_mask: ``(N, T, J)`` bool joint mask.
+            step_mask: ``(N, T)`` bool, optional: False at steps that are padding, not data
+                (TorchRL's ``Collector(split_trajs=True)`` writes it); such steps are left out
+                of every mean. Absent: every step counts.
         """
 
         pred_joint: NestedKey = K.PRED_JOINT
@@ -146,6 +149,7 @@ class IdentificationLoss(LossModule):
         true_joint: NestedKey = K.TRUE_JOINT_DESCRIPTION
         true_general: NestedKey = K.TRUE_GENERAL_DESCRIPTION
         joint_mask: NestedKey = K.JOINT_MASK
+        step_mask: NestedKey = ("collector", "mask")
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -177,7 +181,7 @@ class IdentificationLoss(LossModule):
         own = [k.true_joint, k.true_general, k.joint_mask]
         if self.identifier_network is None:
             return [k.pred_joint, k.pred_general, *own]
-        return [*self.identifier_network.in_keys, *own]
+        return list(dict.fromkeys([*self.identifier_network.in_keys, *own]))
 
     @property
     def out_keys(self) -> list[NestedKey]:
@@ -202,6 +206,15 @@ class IdentificationLoss(LossModule):
                 flattened batch would be replayed as one sequence across env rows).
         """
         k = self.tensor_keys
+        present = set(tensordict.keys(True))
+        missing = [key for key in self.in_keys if unravel_key(key) not in present]
+        if missing:
+            # A missing recurrent state would silently restart mid-episode slices from zeros.
+            raise KeyError(
+                f"IdentificationLoss: the batch lacks {missing} (targets and the joint mask come "
+                "from the env; the identifier's stored GRU state from its "
+                "make_tensordict_primer() and its step in the collector; set_keys() renames)"
+            )
         if self.identifier_network is not None:
             if tensordict.batch_dims < 2:
                 raise ValueError(
@@ -218,18 +231,29 @@ class IdentificationLoss(LossModule):
         true_joint = tensordict.get(k.true_joint)
         true_general = tensordict.get(k.true_general)
         mask = tensordict.get(k.joint_mask).bool()
+        steps = tensordict.get(k.step_mask, None)
+        if steps is not None:
+            steps = steps.bool().reshape(pred_general.shape[:-1])
+            mask = mask & steps.unsqueeze(-1)
 
         sq = torch.where(mask.unsqueeze(-1), (pred_joint - true_joint).pow(2), 0.0)
         num_entries = (mask.sum() * sq.shape[-1]).clamp_min(1)
         l_joint = sq.sum() / num_entries
-        l_general = (pred_general - true_general).pow(2).mean()
+        sq_general = (pred_general - true_general).pow(2)
+        if steps is None:
+            l_general = sq_general.mean()
+        else:
+            sq_general = torch.where(steps.unsqueeze(-1), sq_general, 0.0)
+            l_general = sq_general.sum() / (steps.sum() * sq_general.shape[-1]).clamp_min(1)
         out = {
             "loss_identification": self.joint_coef * l_joint + self.general_coef * l_general,
             "mse_joint": l_joint.detach(),
             "mse_general": l_general.detach(),
         }
         if self.diagnostics:
-            out.update(_field_errors(pred_joint, pred_general, true_joint, true_general, mask))
+            out.update(
+                _field_errors(pred_joint, pred_general, true_joint, true_general, mask, steps)
+            )
         return TensorDict(out, batch_size=[])
 
 
@@ -240,8 +264,10 @@ def _field_errors(
     true_joint: torch.Tensor,
     true_general: torch.Tensor,
     mask: torch.Tensor,
+    steps: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Mean absolute error per field in physical units, ``error_<field>`` -> 0-d tensor."""
+    """Mean absolute error per field in physical units, ``error_<field>`` -> 0-d tensor, over
+    the joints in ``mask`` and the steps in ``steps`` (None: all)."""
     joint_abs = (
         JOINT_NORMALIZER.denormalize(pred_joint) - JOINT_NORMALIZER.denormalize(true_joint)
     ).abs()
@@ -250,7 +276,12 @@ def _field_errors(
     general_abs = (
         GENERAL_NORMALIZER.denormalize(pred_general) - GENERAL_NORMALIZER.denormalize(true_general)
     ).abs()
-    general_cols = general_abs.flatten(0, -2).mean(0)  # (Dg,)
+    if steps is None:
+        general_cols = general_abs.flatten(0, -2).mean(0)  # (Dg,)
+    else:
+        valid = steps.unsqueeze(-1)
+        general_cols = torch.where(valid, general_abs, 0.0).flatten(0, -2).sum(0)
+        general_cols = general_cols / steps.sum().clamp_min(1)
     errors = {}
     for name, sl in JOINT_SLICES.items():
         errors[f"error_{name}"] = joint_cols[sl].sum() / (num_joints * (sl.stop - sl.start))

@@ -87,8 +87,9 @@ class IdentificationReward(TensorDictModuleBase):
     class _AcceptedKeys:
         """Configurable tensordict keys (set with :meth:`set_keys`).
 
-        A ``("next", ...)`` key that is missing is read from the root entry instead (the targets
-        and the mask are constant within an episode).
+        A missing ``("next", ...)`` target or mask key is read from the root entry instead (they
+        are constant within an episode); the predictions and the reward are not (a root
+        prediction is the estimate after ``o_t``, one step early).
 
         Attributes:
             pred_joint: ``(N, T, J, Dj)`` normalized joint prediction after ``o_{t+1}``.
@@ -192,12 +193,25 @@ class IdentificationReward(TensorDictModuleBase):
         return keys
 
     @staticmethod
-    def _get(tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
+    def _get(
+        tensordict: TensorDictBase, key: NestedKey, episode_constant: bool = False
+    ) -> torch.Tensor:
+        """``tensordict[key]``; an ``episode_constant`` ``("next", ...)`` key may come from the
+        root entry."""
         value = tensordict.get(key, None)
-        if value is None and isinstance(key, tuple) and key[0] == "next":
-            value = tensordict.get(key[1:] if len(key) > 2 else key[1], None)
+        root = None
+        if isinstance(key, tuple) and key[0] == "next":
+            root = key[1:] if len(key) > 2 else key[1]
+        if value is None and episode_constant and root is not None:
+            value = tensordict.get(root, None)
         if value is None:
-            raise KeyError(f"IdentificationReward: key {key} not found in the rollout.")
+            hint = ""
+            if root is not None and tensordict.get(root, None) is not None:
+                hint = (
+                    f" (the rollout has the root entry {root}, the estimate one step early: give "
+                    "IdentificationReward the identifier, which scores the 'next' observations)"
+                )
+            raise KeyError(f"IdentificationReward: key {key} not found in the rollout{hint}")
         return value
 
     @torch.no_grad()
@@ -263,7 +277,10 @@ class IdentificationReward(TensorDictModuleBase):
             self._predict_next(tensordict)
         names = ("pred_joint", "pred_general", "true_joint", "true_general", "joint_mask")
         inputs = TensorDict(
-            {name: self._get(tensordict, getattr(k, name)) for name in names},
+            {
+                name: self._get(tensordict, getattr(k, name), name.startswith(("true", "joint")))
+                for name in names
+            },
             batch_size=tensordict.batch_size,
         )
         # In chunks, like the predictions: the errors' temporaries are several (..., J, Dj)

@@ -116,6 +116,35 @@ def test_loss_replays_rollout_predictions(env_factory, sizes):
     IdentificationLoss(None)(rollout.reshape(-1))  # stored predictions: any batch shape
 
 
+def test_loss_names_missing_inputs_instead_of_restarting_from_zeros(env_factory, sizes):
+    """A batch without the stored GRU state (mid-episode slices would restart from zeros) or
+    without a target is a KeyError naming the missing key, not a silent loss or a TypeError."""
+    identifier, _, _, rollout = _rollout(env_factory, sizes)
+    loss = IdentificationLoss(identifier)
+    assert len(loss.in_keys) == len(set(loss.in_keys))
+    for key in (K.IDENTIFIER_HIDDEN, K.TRUE_JOINT_DESCRIPTION):
+        with pytest.raises(KeyError, match=str(key).replace("(", r"\(").replace(")", r"\)")):
+            loss(rollout.exclude(key))
+    with pytest.raises(KeyError, match="'identifier', 'joint'"):
+        IdentificationLoss(None)(rollout.exclude(K.PRED_JOINT))
+
+
+def test_loss_leaves_out_padding_steps_of_split_trajectories():
+    """Steps a ``("collector", "mask")`` marks as padding (``split_trajs=True``) count in no mean:
+    the loss and errors equal those of the valid steps alone, whatever the padding holds."""
+    batch = _hand_batch()
+    padded = torch.cat([batch, batch[:, :1].clone()], dim=1)  # (2, 3): a third, padding step
+    padded.get(K.PRED_JOINT)[:, 2] = 1e3
+    padded.get(K.PRED_GENERAL)[:, 2] = -1e3
+    steps = torch.tensor([[True, True, False], [True, True, False]])
+    padded.set(("collector", "mask"), steps)
+    masked, valid = IdentificationLoss(None)(padded), IdentificationLoss(None)(batch)
+    for key in ("loss_identification", "mse_joint", "mse_general", "error_total_mass"):
+        torch.testing.assert_close(masked[key], valid[key])
+    # Without the mask the padding counts (the check above can fail).
+    assert IdentificationLoss(None)(padded.exclude("collector"))["mse_general"] > 1e5
+
+
 def test_loss_gradients_reach_identifier_only(env_factory, sizes):
     """Backward of loss_identification fills identifier grads; actor and data stay untouched."""
     identifier, actor, _, rollout = _rollout(env_factory, sizes)

@@ -94,6 +94,15 @@ def test_reward_set_keys_and_root_fallback():
         reward.set_keys(rewards="x")
 
 
+def test_reward_does_not_score_root_predictions_as_next_ones():
+    """Predictions are not read from the root (the estimate after o_t, one step early, as a
+    rollout of the identifier alone holds): a KeyError that says to give the identifier."""
+    td = _batch(0.1, 0.3)
+    td.set(K.PRED_JOINT, td.get("next").pop(K.PRED_JOINT))
+    with pytest.raises(KeyError, match="one step early: give IdentificationReward the identifier"):
+        IdentificationReward()(td)
+
+
 def test_reward_scores_the_estimate_after_the_next_observation(env_factory, sizes):
     """On a rollout, r_id at t uses the prediction after o_{t+1}, exact at episode ends."""
     torch.manual_seed(0)
