@@ -69,7 +69,9 @@ TRUNCATED = "truncated"
 IS_INIT = "is_init"
 """``(N, 1)`` bool: True on the first step of an episode (TorchRL ``InitTracker``)."""
 STEP_COUNT = "step_count"
-"""``(N, 1)`` int64: control steps since the episode started."""
+"""``(N, 1)`` int64: control steps since the episode started. TorchRL's ``StepCounter``, if
+appended, counts under the same key (the same values: it resets where the env does), and its
+``max_steps`` can truncate episodes earlier than the env's own length."""
 
 INFO = "info"
 NAN_RESETS = (INFO, "nan_resets")
