@@ -97,14 +97,24 @@ class EvalResult:
 
 
 @torch.no_grad()
-def evaluate_method(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> EvalResult:
-    """Run one method's networks on a fresh held-out env for one episode and record errors."""
+def evaluate_method(
+    trainer: ActiveIdTrainer, cfg: DictConfig, method: str, progress: bool = False
+) -> EvalResult:
+    """Run one method's networks on a fresh held-out env for one episode and record errors
+    (``progress``: with a progress bar over the episode's steps)."""
     env = make_env_from_cfg(
         _with_envs(cfg, cfg.eval.num_embodiments * len(cfg.robots)), seed=cfg.eval.seed
     )
     trainer.use_env(env)
     trainer.actions = "policy" if method == "active" else method
-    traj = trainer.collect(env.max_episode_steps)
+    with tqdm(
+        total=env.max_episode_steps,
+        desc=f"{method} episode",
+        unit="step",
+        disable=not progress,
+        dynamic_ncols=True,
+    ) as bar:
+        traj = trainer.collect(env.max_episode_steps, progress=bar.update)
     # The estimate after step t is the identifier's output on o_{t+1} (the collection carries only
     # its GRU state; the reward module evaluates the heads on the "next" observations).
     trainer.reward(traj)

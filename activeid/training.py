@@ -33,7 +33,7 @@ import math
 import time
 import warnings
 import weakref
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -549,8 +549,11 @@ class ActiveIdTrainer:
             return self.policy(td)
 
     @torch.no_grad()
-    def collect(self, steps: int) -> TensorDictBase:
+    def collect(
+        self, steps: int, progress: Callable[[int], object] | None = None
+    ) -> TensorDictBase:
         """Roll the env ``steps`` control steps from the carried state; returns ``(N, T)``.
+        ``progress``, if given, is called with 1 after each step (e.g. a tqdm bar's ``update``).
 
         Steps are written into one preallocated ``(N, T)`` buffer as they come (no second copy
         of the rollout at the end). Entries the env hands out as the same tensor at every step
@@ -603,6 +606,8 @@ class ActiveIdTrainer:
                     if ("next", *key) in shared:
                         td_next.set(key, shared[("next", *key)])
                 td = td_next
+                if progress is not None:
+                    progress(1)
         self.carry = td
         for key, value in shared.items():
             buffer.set(key, _over_time(value, steps))

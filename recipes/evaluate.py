@@ -74,7 +74,7 @@ def main(argv: list[str]) -> int:
         envs = cfg.eval.num_embodiments * len(cfg.robots)
         print(f"evaluating {method}: one {cfg.env.episode_length_s:g} s episode of {envs} envs")
         start = time.perf_counter()
-        results.append(evaluate_method(trainer, cfg, method))
+        results.append(evaluate_method(trainer, cfg, method, progress=True))
         del trainer
         release_memory(cfg.device)  # its envs and graphs, before the next method's are built
         print(f"evaluated {method} ({time.perf_counter() - start:.0f} s)")

@@ -132,7 +132,8 @@ def _beside_the_checkpoint(cfg: DictConfig, path: str) -> DictConfig:
         "logger": {"log_dir": str(here.parent.parent), "exp_name": here.parent.name},
         "checkpoint_path": own_path,
     }
-    print(f"note: {path} is not where its run wrote it ({written}); this run writes beside it")
+    if distributed.is_main():
+        print(f"note: {path} is not where its run wrote it ({written}); this run writes beside it")
     return OmegaConf.merge(cfg, moved)
 
 

@@ -229,3 +229,15 @@ def test_nonfinite_actions_are_counted_and_warned_of_once(
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # shown once: a second warning would raise here
         assert trainer.iteration_step()["nonfinite_actions"] > 0
+
+
+def test_collect_reports_each_step_to_its_progress_callback(
+    make_trainer: Callable[..., ActiveIdTrainer],
+) -> None:
+    """``collect(steps, progress)`` calls ``progress(1)`` once per step (a tqdm bar's update:
+    evaluate.py's bar over a 1000-step episode), and the rollout is the same without it."""
+    calls: list[int] = []
+    with_bar = make_trainer().collect(5, progress=calls.append)
+    assert calls == [1] * 5
+    without = make_trainer().collect(5)
+    torch.testing.assert_close(with_bar[keys.ACTION], without[keys.ACTION])
