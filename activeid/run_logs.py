@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import bisect
 import csv
+import math
 import warnings
 from pathlib import Path
 
@@ -21,6 +22,11 @@ DEFAULT_PANELS: dict[str, tuple[str, ...]] = {
     "identification MSE (normalized)": ("mse_joint", "mse_general"),
     "PPO losses": ("loss_objective", "loss_critic"),
     "env steps per second": ("steps_per_s",),
+    "resets and non-finite actions per iteration": (
+        "nan_resets",
+        "overflow_resets",
+        "nonfinite_actions",
+    ),
 }
 #: Per-robot errors (physical units) drawn one panel each, a line per robot.
 ROBOT_PANELS: tuple[str, ...] = (
@@ -85,6 +91,16 @@ def write_table(scalars: dict[str, tuple[list[float], list[float]]], path: str |
     return path
 
 
+def first_nonfinite(scalars: dict[str, tuple[list[float], list[float]]]) -> dict[str, float]:
+    """Metric -> the first frame count at which it was logged NaN or infinite (a diverged run:
+    a plot leaves such points out without a trace), for the metrics that ever were."""
+    return {
+        name: next(f for f, v in zip(frames, values, strict=True) if not math.isfinite(v))
+        for name, (frames, values) in scalars.items()
+        if not all(math.isfinite(v) for v in values)
+    }
+
+
 def plot_run(
     scalars: dict[str, tuple[list[float], list[float]]],
     path: str | Path,
@@ -92,7 +108,10 @@ def plot_run(
 ) -> Path:
     """Draw ``panels`` (title -> metrics; default :data:`DEFAULT_PANELS` plus a panel per
     :data:`ROBOT_PANELS` metric with a line per robot) against env steps into a PNG at ``path``.
-    Metrics the run did not log are left out. Returns the path."""
+    Metrics the run did not log are left out. Points are marked, so that a curve of one
+    finite point still shows; where a metric turned NaN or infinite, a dashed line marks the
+    frame and its label says so, and the figure's title names the first such metric. Returns
+    the path."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -110,17 +129,28 @@ def plot_run(
     cols = min(4, len(panels))
     rows = -(-len(panels) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.5 * cols, 3.2 * rows), squeeze=False)
+    bad = first_nonfinite(scalars)
     for ax, (title, metrics) in zip(axes.flat, panels.items(), strict=False):
         for metric in metrics:
-            ax.plot(*scalars[metric], label=metric)
+            label = metric if metric not in bad else f"{metric} (non-finite from {bad[metric]:g})"
+            (line,) = ax.plot(*scalars[metric], marker=".", markersize=3, label=label)
+            if metric in bad:
+                ax.axvline(bad[metric], color=line.get_color(), linestyle="--", linewidth=1)
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("env steps")
         if all(m.split("/")[-1].startswith("error_") for m in metrics):
             ax.set_yscale("log")
-        if len(metrics) > 1:
+        if len(metrics) > 1 or any(m in bad for m in metrics):
             ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
+    if bad:
+        name = min(bad, key=lambda m: (bad[m], m))
+        fig.suptitle(
+            f"non-finite values logged: {name} from {bad[name]:g} env steps on "
+            f"({len(bad)} metrics in all)",
+            color="red",
+        )
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)

@@ -41,6 +41,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictSequential
 from tensordict.utils import NestedKey
+from torch.nn.utils import get_total_norm
 from torchrl.envs import Compose, InitTracker
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
@@ -865,6 +866,16 @@ class ActiveIdTrainer:
             metrics["gpu_memory_gib"] = torch.cuda.memory_allocated(self.device) / 2**30
             metrics["gpu_peak_memory_gib"] = torch.cuda.max_memory_allocated(self.device) / 2**30
         return distributed.reduce_metrics(metrics)  # mean over ranks, counts summed
+
+    def nonfinite_networks(self) -> list[str]:
+        """The networks (of ``actor``, ``critic``, ``identifier``) with a NaN or infinite
+        parameter: a diverged update, which no later one undoes. One norm reduction each."""
+        nets = {"actor": self.actor, "critic": self.critic, "identifier": self.identifier}
+        return [
+            name
+            for name, net in nets.items()
+            if not torch.isfinite(get_total_norm([p.detach() for p in net.parameters()]))
+        ]
 
     # ---------------------------------------------------------------------------- checkpoints
     def state_dict(self, env_state: bool = True) -> dict[str, Any]:

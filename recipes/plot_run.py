@@ -2,9 +2,10 @@
 
     python recipes/plot_run.py runs/ppo_active_id [out=DIR]
 
-Writes ``training_curves.png`` (r_id, identification MSE, PPO losses, steps/s and per-robot errors
-against env steps) and ``scalars.csv`` (a ``frames`` column and one column per metric) into
-``out`` (default: the run folder).
+Writes ``training_curves.png`` (r_id, identification MSE, PPO losses, steps/s, resets and
+non-finite actions, and per-robot errors against env steps; metrics that turned NaN are marked
+and listed) and ``scalars.csv`` (a ``frames`` column and one column per metric) into ``out``
+(default: the run folder).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from activeid.run_logs import plot_run, read_scalars, write_table
+from activeid.run_logs import first_nonfinite, plot_run, read_scalars, write_table
 
 
 def main(argv: list[str]) -> int:
@@ -32,6 +33,10 @@ def main(argv: list[str]) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"wrote {figure} and {table} ({len(scalars)} metrics)")
+    bad = first_nonfinite(scalars)
+    if bad:
+        listed = ", ".join(f"{m} from {f:g}" for m, f in sorted(bad.items(), key=lambda x: x[1]))
+        print(f"note: non-finite values logged (env steps): {listed}")
     return 0
 
 

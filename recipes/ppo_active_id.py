@@ -18,8 +18,9 @@ resume=PATH continues the checkpoint's run with the checkpoint's configuration, 
 checkpoint lies in; key=value items change it (e.g. collector.total_frames=... to train longer; the
 annealed learning rate then follows the longer schedule, so it rises to that schedule's value at the
 current iteration), but for seed, env.num_envs and collector.rollout_steps, which it keeps.
-Exit status: 0 when the run (or its collector.run_iterations share) is done, 2 for bad input, 130 or
-143 when SIGINT or SIGTERM stopped it early (its checkpoint written: resume it).
+Exit status: 0 when the run (or its collector.run_iterations share) is done, 2 for bad input, 3 when
+training diverged (non-finite network parameters: it stops without overwriting the last checkpoint),
+130 or 143 when SIGINT or SIGTERM stopped it early (its checkpoint written: resume it).
 """
 
 from __future__ import annotations
@@ -276,6 +277,9 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
             f"this run: iterations {trainer.iteration + 1} to {last}; writing to {run_dir}"
         )
     first_metrics = None
+    # The iteration the checkpoint file holds (None: this run has written none yet).
+    saved = trainer.iteration if cfg.resume else None
+    diverged: list[str] = []
     bar = tqdm(
         total=last * trainer.frames_per_iteration,
         initial=trainer.frames,
@@ -293,9 +297,25 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
                     logger.log_scalar(name, value, step=trainer.frames)
             bar.update(trainer.frames_per_iteration)
             bar.set_postfix({k: f"{metrics[k]:.3g}" for k in SUMMARY})
+            # Non-finite weights never recover: stop, and keep the last checkpoint's finite ones.
+            diverged = trainer.nonfinite_networks()
+            if diverged:
+                break
             if trainer.iteration % cfg.checkpoint.every == 0:
                 checkpoint(trainer, ckpt_path)
+                saved = trainer.iteration
     bar.close()
+    if diverged:
+        if main_rank:
+            kept = f"{ckpt_path} holds iteration {saved}" if saved is not None else "none was"
+            print(
+                f"training diverged at iteration {trainer.iteration}: the "
+                f"{', '.join(diverged)} parameters are no longer finite (a learning rate too "
+                f"high, or non-finite inputs); no checkpoint was written after it ({kept}); "
+                "lower optim.lr or check the settings, then resume or start again",
+                file=sys.stderr,
+            )
+        return 3
     checkpoint(trainer, ckpt_path)
     # Stopped by a signal (here or on another rank): 128 + its number, as a shell reports a
     # process the signal ended, so that a job script can tell "resume me" from "done".

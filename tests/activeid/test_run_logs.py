@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from activeid.run_logs import read_scalars, write_table
+from activeid.run_logs import first_nonfinite, plot_run, read_scalars, write_table
 
 
 def test_a_resume_from_an_older_checkpoint_replaces_the_rows_it_logs_again(
@@ -40,3 +40,17 @@ def test_a_row_cut_off_while_written_is_skipped_with_a_warning_naming_it(tmp_pat
     with pytest.warns(UserWarning, match=r"reward_id.csv:3: skipped the unreadable row"):
         read = read_scalars(tmp_path)
     assert read["reward_id"] == ([32, 64], [0.5, 0.6])
+
+
+def test_a_diverged_run_is_marked_where_its_metrics_turned_non_finite(tmp_path: Path) -> None:
+    """NaN or infinite values read back as such; ``first_nonfinite`` gives each such metric's
+    first bad frame (plot_run draws a dashed line there and names it in the title), and a run
+    whose curves hold one finite point each still plots."""
+    (tmp_path / "scalars").mkdir()
+    (tmp_path / "scalars" / "reward_id.csv").write_text("16,0.5\n32,nan\n48,nan\n")
+    (tmp_path / "scalars" / "loss_critic.csv").write_text("16,1.0\n32,2.0\n48,inf\n")
+    (tmp_path / "scalars" / "nan_resets.csv").write_text("16,0\n32,3\n48,0\n")
+    read = read_scalars(tmp_path)
+    assert first_nonfinite(read) == {"reward_id": 32, "loss_critic": 48}
+    figure = plot_run(read, tmp_path / "curves.png")
+    assert figure.stat().st_size > 10_000

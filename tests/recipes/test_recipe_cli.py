@@ -135,6 +135,38 @@ def test_resume_keeps_the_seed_and_iteration_size_and_writes_beside_the_checkpoi
     assert (copy / "checkpoint.pt").read_bytes() == done
 
 
+def test_a_diverged_run_stops_and_keeps_its_last_finite_checkpoint(
+    small_networks: list[str],
+    recipe: ModuleType,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Weights that turned non-finite (here: the actor's, after the third iteration, as an update
+    that diverged leaves them) stop the run with exit status 3 and a message naming the network;
+    the checkpoint of the last finite iteration is not overwritten."""
+    import torch
+
+    real_step = recipe.ActiveIdTrainer.iteration_step
+
+    def diverging_step(trainer: object) -> dict[str, float]:
+        metrics = real_step(trainer)
+        if trainer.iteration == 3:
+            with torch.no_grad():
+                next(trainer.actor.parameters()).fill_(float("nan"))
+        return metrics
+
+    monkeypatch.setattr(recipe.ActiveIdTrainer, "iteration_step", diverging_step)
+    args = [*TINY, *small_networks, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
+    assert recipe.main([*args, "checkpoint.every=1"]) == 3
+    err = capsys.readouterr().err
+    assert "training diverged at iteration 3: the actor parameters" in err
+    assert "holds iteration 2" in err
+    state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert state["iteration"] == 2
+    assert all(torch.isfinite(v).all() for v in state["actor"].values())
+
+
 def test_runs_started_at_once_take_different_folders(recipe: ModuleType, tmp_path: Path) -> None:
     """Two runs that choose their folder before either has written anything (a seed sweep
     started at once) still get different folders; a folder holding other files is skipped; a

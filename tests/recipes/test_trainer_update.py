@@ -219,9 +219,11 @@ def test_nonfinite_actions_are_counted_and_warned_of_once(
     warns; a healthy policy counts none."""
     trainer = make_trainer("loss.ppo_epochs=1")
     assert trainer.iteration_step()["nonfinite_actions"] == 0
+    assert trainer.nonfinite_networks() == []
     with torch.no_grad():
         for p in trainer.actor.parameters():
             p.fill_(float("nan"))
+    assert trainer.nonfinite_networks() == ["actor"]
     with pytest.warns(UserWarning, match="non-finite action entries"):
         first = trainer.iteration_step()
     n, t = trainer.cfg.env.num_envs, trainer.cfg.collector.rollout_steps
