@@ -48,7 +48,14 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
 
 
 def _umask() -> int:
-    """The process's umask (reading it means setting it: set back at once)."""
+    """The process's umask: from ``/proc/self/status`` where Linux gives it, else by setting it
+    and setting it back at once (which other threads could see for that instant)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
     mask = os.umask(0o022)
     os.umask(mask)
     return mask

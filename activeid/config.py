@@ -225,9 +225,13 @@ class ExperimentCfg:
     eval: EvalCfg = field(default_factory=EvalCfg)
 
 
+_EMPTY_YAML_STRING = "''"
+
+
 def _dotlist(argv: list[str]) -> DictConfig:
     """``key=value`` items as a config; ``robots=go2`` or ``robots=go2,g1`` (no brackets) read as
-    the list they mean, and ``key=`` (nothing after the ``=``) as the empty string.
+    the list they mean, and ``key=`` (nothing after the ``=``) as the empty string (``key=null``
+    is None).
 
     Raises:
         ConfigError: For an item without ``=`` or a value that is not YAML (a list split by the
@@ -244,11 +248,12 @@ def _dotlist(argv: list[str]) -> DictConfig:
         if key == "robots" and value and not value.startswith("["):
             value = f"[{value}]"
         try:
-            parts.append(OmegaConf.from_dotlist([f"{key}={value or chr(39) * 2}"]))
+            parts.append(OmegaConf.from_dotlist([f"{key}={value or _EMPTY_YAML_STRING}"]))
         except yaml.YAMLError as err:
+            first_line = " ".join(str(err).splitlines()[0].split())
             raise ConfigError(
-                f"{item}: not a value ({' '.join(str(err).split(chr(10))[0].split())}); a shell "
-                "splits at spaces: write a list as robots=[go2,g1], or quote the item"
+                f"{item}: not a value ({first_line}); a shell splits at spaces: write a list as "
+                "robots=[go2,g1], or quote the item"
             ) from err
     return OmegaConf.merge(*parts) if parts else OmegaConf.create()
 
@@ -259,9 +264,13 @@ def _one_line(err: Exception) -> str:
     return f"{key}: {message}" if key and key not in message else message
 
 
+#: Settings for which infinity means something (no gradient clipping).
+_INFINITE_ALLOWED = ("optim.max_grad_norm",)
+
+
 def _non_finite(node: Any, prefix: str = "") -> str | None:  # noqa: ANN401
-    """The first ``key=value`` of ``node`` (a config container) whose value is a NaN or infinite
-    float, or None."""
+    """The first ``key=value`` of ``node`` (a config container) whose value is a NaN, or an
+    infinite float outside :data:`_INFINITE_ALLOWED`, or None."""
     items = node.items() if isinstance(node, dict) else enumerate(node)
     for key, value in items:
         name = f"{prefix}.{key}" if isinstance(node, dict) else f"{prefix}[{key}]"
@@ -270,6 +279,8 @@ def _non_finite(node: Any, prefix: str = "") -> str | None:  # noqa: ANN401
             if found:
                 return found
         elif isinstance(value, float) and not math.isfinite(value):
+            if math.isinf(value) and name.lstrip(".") in _INFINITE_ALLOWED:
+                continue
             return f"{name.lstrip('.')}={value}"
     return None
 

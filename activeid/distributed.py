@@ -261,6 +261,12 @@ def standardize(x: torch.Tensor, eps: float = torch.finfo(torch.float).resolutio
     return (x - mean.to(x.dtype)) / std.to(x.dtype).clamp_min(eps)
 
 
+def barrier() -> None:
+    """Wait until every rank gets here (e.g. rank 0's checkpoint write done). Collective."""
+    if is_distributed():
+        dist.barrier()
+
+
 def any_rank(flag: bool) -> bool:
     """True on every rank if ``flag`` is True on any rank (e.g. a stop request seen by one rank, so
     that all leave the training loop at the same iteration). Collective."""

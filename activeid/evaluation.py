@@ -25,6 +25,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 from omegaconf import DictConfig
@@ -139,19 +140,26 @@ def _with_envs(cfg: DictConfig, num_envs: int) -> DictConfig:
     return OmegaConf.create(c)
 
 
-def train_baseline(cfg: DictConfig, method: str, progress: bool = False) -> ActiveIdTrainer:
-    """A fresh identifier trained on data from a passive excitation (identifier-only PPO loop)."""
+def train_baseline(
+    cfg: DictConfig, method: str, progress: Literal["bar", "lines"] | None = None
+) -> ActiveIdTrainer:
+    """A fresh identifier trained on data from a passive excitation (identifier-only PPO loop);
+    ``progress``: a progress bar, a line per iteration (for log files), or nothing."""
     trainer = ActiveIdTrainer(cfg, actions=method)
     bar = tqdm(
         range(cfg.eval.baseline_iterations),
         desc=f"{method} baseline",
         unit="iteration",
-        disable=not progress,
+        disable=progress != "bar",
         dynamic_ncols=True,
     )
     for _ in bar:
         metrics = trainer.iteration_step()
-        bar.set_postfix({k: f"{metrics[k]:.4f}" for k in ("mse_joint", "mse_general")})
+        errors = {k: f"{metrics[k]:.4f}" for k in ("mse_joint", "mse_general")}
+        bar.set_postfix(errors)
+        if progress == "lines":
+            listed = " ".join(f"{k}={v}" for k, v in errors.items())
+            print(f"  {method} iteration {trainer.iteration}: {listed}")
     return trainer
 
 

@@ -149,10 +149,11 @@ def check_input_widths(
     matrix-product shape error deep inside the network would name neither."""
     for (name, width), tensor in zip(widths.items(), inputs, strict=False):
         if width and tensor is not None and tensor.shape[-1] != width:
+            arg = f"{name.removeprefix('true_')}_dim"  # the true descriptions share the widths
             raise ValueError(
-                f"{owner} was built for {name} of width {width} ({name}_dim={width}), but its "
+                f"{owner} was built for {name} of width {width} ({arg}={width}), but its "
                 f"{name} input has shape {tuple(tensor.shape)}: build it with "
-                f"{name}_dim={tensor.shape[-1]}, or check which entry is read as {name}"
+                f"{arg}={tensor.shape[-1]}, or check which entry is read as {name}"
             )
 
 

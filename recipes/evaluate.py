@@ -70,11 +70,12 @@ def main(argv: list[str]) -> int:
                 f"training the {method} baseline's identifier "
                 f"({cfg.eval.baseline_iterations} iterations)"
             )
-            trainer = train_baseline(cfg, method, progress=True)
+            progress = "bar" if cfg.logger.progress_bar else "lines"
+            trainer = train_baseline(cfg, method, progress=progress)
         envs = cfg.eval.num_embodiments * len(cfg.robots)
         print(f"evaluating {method}: one {cfg.env.episode_length_s:g} s episode of {envs} envs")
         start = time.perf_counter()
-        results.append(evaluate_method(trainer, cfg, method, progress=True))
+        results.append(evaluate_method(trainer, cfg, method, progress=cfg.logger.progress_bar))
         del trainer
         release_memory(cfg.device)  # its envs and graphs, before the next method's are built
         print(f"evaluated {method} ({time.perf_counter() - start:.0f} s)")

@@ -20,12 +20,15 @@ annealed learning rate then follows the longer schedule, so it rises to that sch
 current iteration), but for seed, env.num_envs and collector.rollout_steps, which it keeps.
 Exit status: 0 when the run (or its collector.run_iterations share) is done, 2 for bad input, 3 when
 training diverged (non-finite network parameters: it stops without overwriting the last checkpoint),
-130 or 143 when SIGINT or SIGTERM stopped it early (its checkpoint written: resume it).
+130 or 143 when SIGINT or SIGTERM stopped it early (its checkpoint written: resume it). Under
+torchrun rank 0 gives the status (torchrun then reports a non-zero one as a failed child) and the
+other ranks exit 0 once rank 0 has written its checkpoint.
 """
 
 from __future__ import annotations
 
 import itertools
+import os
 import signal
 import sys
 import tempfile
@@ -59,9 +62,9 @@ def main(argv: list[str]) -> int:
         if resume:
             state = _load_resumable(resume)
             cfg = saved_cfg(state["config"], [*argv, f"resume={resume}"])
-            _check_resumable(state["config"], cfg, resume)
-            if not any(a.split("=", 1)[0] in _FOLDER_KEYS for a in argv):
-                cfg = _beside_the_checkpoint(cfg, resume)
+            _check_resumable(state, cfg, resume)
+            given = {a.split("=", 1)[0] for a in argv} & set(_FOLDER_KEYS)
+            cfg = _beside_the_checkpoint(cfg, resume, given)
         distributed.init(cfg.device)  # joins torchrun's process group when WORLD_SIZE > 1
         if state is None and distributed.is_main():
             cfg, claim = _in_a_fresh_folder(cfg)
@@ -108,10 +111,18 @@ _FIXED_ON_RESUME = {
 _FOLDER_KEYS = ("logger.log_dir", "logger.exp_name", "checkpoint_path")
 
 
-def _check_resumable(saved: dict, cfg: DictConfig, path: str) -> None:
-    """A one-line :class:`ConfigError` for a change of a :data:`_FIXED_ON_RESUME` setting."""
+def _check_resumable(state: dict, cfg: DictConfig, path: str) -> None:
+    """A one-line :class:`ConfigError` for a change of a :data:`_FIXED_ON_RESUME` setting. The
+    seed may change where the envs and RNG streams start fresh, seeded from it (a portable
+    checkpoint, or one written by another number of processes)."""
+    saved = OmegaConf.create(state["config"])
+    ranks = state.get("ranks")
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    fresh = ranks == [] or (ranks is not None and int(state.get("world_size", 1)) != world)
     for key, why in _FIXED_ON_RESUME.items():
-        old, new = OmegaConf.select(OmegaConf.create(saved), key), OmegaConf.select(cfg, key)
+        if key == "seed" and fresh:
+            continue
+        old, new = OmegaConf.select(saved, key), OmegaConf.select(cfg, key)
         if old != new:
             raise ConfigError(
                 f"resume={path} does not fit this configuration: {key} ({old} -> {new}) cannot "
@@ -119,22 +130,31 @@ def _check_resumable(saved: dict, cfg: DictConfig, path: str) -> None:
             )
 
 
-def _beside_the_checkpoint(cfg: DictConfig, path: str) -> DictConfig:
-    """``cfg`` writing beside the checkpoint at ``path`` when that is not where its run wrote it
-    (a copied or moved run folder, or a ``weights.pt`` taken to another machine), instead of
-    into the run folder its configuration names, which may hold that run or another."""
+def _beside_the_checkpoint(cfg: DictConfig, path: str, given: set[str]) -> DictConfig:
+    """``cfg`` writing beside the checkpoint at ``path`` when that is not where its configuration
+    says its run wrote (a copied or moved run folder, a ``weights.pt`` taken to another machine,
+    or a relative ``logger.log_dir`` seen from another working folder), instead of into the run
+    folder its configuration names, which may hold that run or another. The ``given`` folder
+    keys (of :data:`_FOLDER_KEYS`, set on the command line) keep their values."""
     here = Path(path).resolve()
     run_dir = Path(cfg.logger.log_dir) / cfg.logger.exp_name
     written = Path(cfg.checkpoint_path) if cfg.checkpoint_path else run_dir / "checkpoint.pt"
     if here in (written.resolve(), written.with_name("weights.pt").resolve()):
         return cfg
-    own_path = "" if here.name in ("checkpoint.pt", "weights.pt") else str(here)
-    moved = {
-        "logger": {"log_dir": str(here.parent.parent), "exp_name": here.parent.name},
-        "checkpoint_path": own_path,
+    beside = {
+        "logger.log_dir": str(here.parent.parent),
+        "logger.exp_name": here.parent.name,
+        "checkpoint_path": "" if here.name in ("checkpoint.pt", "weights.pt") else str(here),
     }
+    moved = OmegaConf.create()
+    for key, value in beside.items():
+        if key not in given:
+            OmegaConf.update(moved, key, value)
     if distributed.is_main():
-        print(f"note: {path} is not where its run wrote it ({written}); this run writes beside it")
+        print(
+            f"note: {path} is not at {written}, where its configuration says its run wrote "
+            "(from this folder); this run writes beside it"
+        )
     return OmegaConf.merge(cfg, moved)
 
 
@@ -173,7 +193,7 @@ class _FolderClaim:
             try:
                 folder.rmdir()
             except OSError:  # not empty (another run writes there) or gone
-                break
+                continue
 
 
 def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim]:
@@ -188,10 +208,15 @@ def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim]:
             f"checkpoint_path={cfg.checkpoint_path} already exists and a new run would overwrite "
             f"it: continue that run with resume={cfg.checkpoint_path}, or choose another path"
         )
+    made: list[Path] = []
     if cfg.checkpoint_path:  # found now, not at the first checkpoint after hours of training
-        _check_writable(Path(cfg.checkpoint_path).parent, "checkpoint_path", cfg.checkpoint_path)
+        folder = Path(cfg.checkpoint_path).parent
+        made = [p for p in (folder, *folder.parents) if not p.exists()][::-1]
+        _check_writable(folder, "checkpoint_path", cfg.checkpoint_path)
     try:
-        return _claim_free_folder(cfg)
+        cfg, claim = _claim_free_folder(cfg)
+        claim.created = made + claim.created
+        return cfg, claim
     except OSError as err:
         raise ConfigError(
             f"logger.log_dir={cfg.logger.log_dir}: cannot create the run's folder there "
@@ -278,7 +303,8 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
         )
     first_metrics = None
     # The iteration the checkpoint file holds (None: this run has written none yet).
-    saved = trainer.iteration if cfg.resume else None
+    resumed_here = cfg.resume and Path(cfg.resume).resolve() == ckpt_path.resolve()
+    saved = trainer.iteration if resumed_here else None
     diverged: list[str] = []
     bar = tqdm(
         total=last * trainer.frames_per_iteration,
@@ -307,7 +333,9 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
     bar.close()
     if diverged:
         if main_rank:
-            kept = f"{ckpt_path} holds iteration {saved}" if saved is not None else "none was"
+            kept = f"{ckpt_path} holds iteration {saved}"
+            if saved is None:
+                kept = f"this run wrote none to {ckpt_path}"
             print(
                 f"training diverged at iteration {trainer.iteration}: the "
                 f"{', '.join(diverged)} parameters are no longer finite (a learning rate too "
@@ -317,13 +345,16 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
             )
         return 3
     checkpoint(trainer, ckpt_path)
+    if not main_rank:
+        # torchrun ends the other ranks once one exits non-zero: wait for rank 0's write, and
+        # leave the exit status to rank 0.
+        distributed.barrier()
+        return 0
     # Stopped by a signal (here or on another rank): 128 + its number, as a shell reports a
     # process the signal ended, so that a job script can tell "resume me" from "done".
     status = 0
     if trainer.iteration < last:
         status = 128 + (stop.signal or signal.SIGTERM)
-    if not main_rank:
-        return status
     if first_metrics is not None:
         print("            " + "  ".join(f"{k:>12}" for k in SUMMARY))
         print("first iter  " + "  ".join(f"{first_metrics[k]:12.4g}" for k in SUMMARY))
@@ -331,6 +362,7 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
     print(f"iteration {trainer.iteration}, {trainer.frames} frames; checkpoint: {ckpt_path}")
     if status:
         print(f"stopped before iteration {last}; continue with resume={ckpt_path}")
+    distributed.barrier()
     return status
 
 

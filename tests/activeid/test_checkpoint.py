@@ -54,6 +54,7 @@ def test_a_write_removes_a_killed_writers_temp_file_and_leaves_a_readable_file(
 
 
 def test_stop_request_names_the_signal_it_received() -> None:
+    """The first signal is kept (the recipe's exit status is 128 + its number)."""
     with StopRequest() as stop:
         assert stop.signal is None
         signal.raise_signal(signal.SIGINT)

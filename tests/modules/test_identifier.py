@@ -13,6 +13,7 @@ from activeid.descriptions import GENERAL_NORMALIZER, JOINT_NORMALIZER
 from activeid.modules import (
     IdentificationLoss,
     IdentificationNet,
+    URMACritic,
     make_identifier,
     make_urma_actor,
     predictions_to_physical,
@@ -227,6 +228,11 @@ def test_inputs_of_another_width_and_a_missing_is_init_are_named(obs_factory, si
         urma(*(td.get(k) for k in (K.NOMINAL_JOINT_DESCRIPTION, *_URMA_STATE_KEYS)))
     with pytest.raises(KeyError, match="InitTracker"):
         _net(sizes)(td.exclude(K.IS_INIT))
+    critic = URMACritic(**sizes["critic"], privileged=True)
+    true_joint = td.get(K.TRUE_JOINT_DESCRIPTION)[..., :20]
+    inputs = [td.get(k) for k in (K.NOMINAL_JOINT_DESCRIPTION, *_URMA_STATE_KEYS)]
+    with pytest.raises(ValueError, match=r"true_joint_description .*joint_description_dim=20"):
+        critic(*inputs, true_joint, td.get(K.TRUE_GENERAL_DESCRIPTION))
 
 
 _URMA_STATE_KEYS = (K.JOINT_STATE, K.JOINT_MASK, K.GENERAL_STATE, K.NOMINAL_GENERAL_DESCRIPTION)

@@ -165,7 +165,7 @@ def test_evaluate_refuses_the_training_seed_and_gives_baselines_the_active_budge
     assert evaluate_script.main([f"checkpoint={path}", "eval.seed=3"]) == 2
     budgets, train_baseline = [], evaluate_script.train_baseline
 
-    def recording_budget(c, method: str, progress: bool = False) -> ActiveIdTrainer:  # noqa: ANN001
+    def recording_budget(c, method: str, progress: str | None = None) -> ActiveIdTrainer:  # noqa: ANN001
         budgets.append(c.eval.baseline_iterations)
         return train_baseline(c, method, progress)
 

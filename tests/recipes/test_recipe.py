@@ -629,6 +629,10 @@ def test_robots_may_be_given_without_brackets() -> None:
     assert list(load_cfg(CONFIG, ["robots=go2,t1"]).robots) == ["go2", "t1"]
 
 
+def test_an_infinite_gradient_norm_limit_means_no_clipping_and_is_accepted() -> None:
+    assert load_cfg(CONFIG, ["optim.max_grad_norm=inf"]).optim.max_grad_norm == float("inf")
+
+
 def test_an_item_with_nothing_after_the_equals_sign_is_the_empty_string() -> None:
     """``logger.backend=`` (what a shell leaves of ``logger.backend=''``) turns logging off."""
     assert load_cfg(CONFIG, ["logger.backend="]).logger.backend == ""

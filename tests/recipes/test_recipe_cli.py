@@ -75,7 +75,8 @@ def test_a_run_that_does_not_start_says_nothing_of_the_folder_it_would_have_take
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.yaml").write_text("another run's")
     args = [*TINY, *small_networks, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
-    assert recipe.main([*args, f"robots=[{tmp_path}/missing.xml]"]) == 2
+    checkpoint_path = f"checkpoint_path={tmp_path}/ck/deep/c.pt"  # its folders go again too
+    assert recipe.main([*args, checkpoint_path, f"robots=[{tmp_path}/missing.xml]"]) == 2
     out = capsys.readouterr()
     assert "note:" not in out.out and "robot error" in out.err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
@@ -114,7 +115,7 @@ def test_resume_keeps_the_seed_and_iteration_size_and_writes_beside_the_checkpoi
     copy of a run folder continues in the copy, leaving the original as it was; a complete run
     resumed again writes nothing."""
     args = [*TINY, *small_networks, f"logger.log_dir={tmp_path}", "logger.exp_name=run"]
-    assert recipe.main([*args, "collector.run_iterations=3"]) == 0
+    assert recipe.main([*args, "collector.run_iterations=3", "checkpoint.portable=true"]) == 0
     run, copy = tmp_path / "run", tmp_path / "copy"
     for item, change in [("seed=7", "seed ("), ("collector.rollout_steps=4", "(8 -> 4)")]:
         capsys.readouterr()
@@ -122,7 +123,19 @@ def test_resume_keeps_the_seed_and_iteration_size_and_writes_beside_the_checkpoi
         err = capsys.readouterr().err
         assert change in err and "cannot change on resume" in err, err
     shutil.copytree(run, copy)
+    shutil.copytree(run, tmp_path / "copy2")
+    shutil.copytree(run, tmp_path / "copy3")
     original = (run / "checkpoint.pt").read_bytes()
+    # A folder key given on the command line is followed; the others still move beside the file.
+    elsewhere = tmp_path / "elsewhere.pt"
+    resume2 = [f"resume={tmp_path / 'copy2' / 'checkpoint.pt'}", f"checkpoint_path={elsewhere}"]
+    assert recipe.main([*resume2, "collector.run_iterations=1"]) == 0
+    assert load_checkpoint(elsewhere)["iteration"] == 4
+    assert len((tmp_path / "copy2" / "scalars" / "lr.csv").read_text().splitlines()) == 4
+    # A portable checkpoint starts its envs and RNG streams afresh from the seed: it may change.
+    weights = tmp_path / "copy3" / "weights.pt"
+    assert recipe.main([f"resume={weights}", "seed=7", "collector.run_iterations=1"]) == 0
+    assert (run / "checkpoint.pt").read_bytes() == original
     assert recipe.main([f"resume={copy / 'checkpoint.pt'}"]) == 0
     assert load_checkpoint(copy / "checkpoint.pt")["iteration"] == 4  # total_frames=64: 4 of 16
     assert (run / "checkpoint.pt").read_bytes() == original
