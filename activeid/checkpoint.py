@@ -15,6 +15,7 @@ import glob
 import os
 import signal
 import tempfile
+import time
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -114,19 +115,27 @@ def load_run_checkpoint(path: str | Path) -> dict[str, Any]:
 
 class StopRequest:
     """Turns SIGINT/SIGTERM into a flag that the training loop checks between iterations, so that
-    it can write a final checkpoint and exit cleanly instead of dying mid-update."""
+    it can write a final checkpoint and exit cleanly instead of dying mid-update. A second signal
+    stops at once (``KeyboardInterrupt``), unless it comes within ``repeat_window_s`` of the
+    first: then it is the same request delivered twice (a batch system signals every process of
+    a job, and torchrun forwards the signal it got to its workers as well)."""
 
-    def __init__(self) -> None:
+    def __init__(self, repeat_window_s: float = 2.0) -> None:
         self.requested = False
         #: The first signal received (None: none).
         self.signal: signal.Signals | None = None
+        self.repeat_window_s = repeat_window_s
+        self._first_at = 0.0
         self._previous: dict[int, Any] = {}
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         del frame
-        if self.requested:  # a second signal: stop now
-            raise KeyboardInterrupt
+        if self.requested:
+            if time.monotonic() - self._first_at < self.repeat_window_s:
+                return  # the first request again, from another sender
+            raise KeyboardInterrupt  # a second request: stop now
         self.requested = True
+        self._first_at = time.monotonic()
         self.signal = signal.Signals(signum)
         print(f"\nreceived {self.signal.name}: finishing this iteration, writing a checkpoint")
 

@@ -330,7 +330,9 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
             if trainer.iteration % cfg.checkpoint.every == 0:
                 checkpoint(trainer, ckpt_path)
                 saved = trainer.iteration
-    bar.close()
+        bar.close()
+        if not diverged:  # inside the handlers: a signal sent twice does not cut this write
+            checkpoint(trainer, ckpt_path)
     if diverged:
         if main_rank:
             kept = f"{ckpt_path} holds iteration {saved}"
@@ -344,7 +346,6 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
                 file=sys.stderr,
             )
         return 3
-    checkpoint(trainer, ckpt_path)
     if not main_rank:
         # torchrun ends the other ranks once one exits non-zero: wait for rank 0's write, and
         # leave the exit status to rank 0.

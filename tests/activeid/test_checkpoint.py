@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 from pathlib import Path
 
 import pytest
@@ -74,11 +75,16 @@ def test_a_file_holding_more_than_tensors_and_values_is_refused(tmp_path: Path) 
 
 
 def test_stop_request_flags_the_first_signal_interrupts_at_the_second_and_restores() -> None:
+    """The first signal sets the flag; one right after it is the same request delivered twice
+    (a batch system and torchrun both signal a worker) and is ignored; a later one interrupts;
+    the previous handlers come back."""
     before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
-    with StopRequest() as stop:
+    with StopRequest(repeat_window_s=0.2) as stop:
         assert not stop.requested
         signal.raise_signal(signal.SIGTERM)
         assert stop.requested
+        signal.raise_signal(signal.SIGTERM)  # within the window: no interruption
+        time.sleep(0.25)
         with pytest.raises(KeyboardInterrupt):
             signal.raise_signal(signal.SIGINT)
     assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
