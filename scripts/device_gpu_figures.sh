@@ -90,7 +90,7 @@
 # twenty-third (11 refused starts, 23:59 to 02:13 UTC; tests only, no change to what runs on the GPU), nor the
 # twenty-fourth (02:30 to 04:48 UTC; the warp backend now writes through write_model_fields: run `tests` first),
 # nor the twenty-fifth (17 calls, 05:00 to 07:28 UTC; env_throughput gained a host-side TorchRL-bound column), nor
-# the twenty-sixth (17 calls, 07:42 to 09:57 UTC), nor the twenty-seventh (10:11 UTC on; its changes are host-side
+# the twenty-sixth (17 calls, 07:42 to 09:57 UTC), nor the twenty-seventh (18 calls, 10:10 to 12:37 UTC; its changes are host-side
 # checks: network input widths, the identification loss's input keys, a nonfinite_actions metric). Since the
 # twenty-sixth: items stream their output into $OUT (a call cut at its limit keeps what ran), failed CUDA-graph captures and compiles warn in the item files, the update item takes
 # VARIANTS as quoted words (before, only the first of several ran), benchmark rows free the previous trainer first
