@@ -103,6 +103,17 @@ def release_memory(device: str | torch.device) -> None:
         torch.cuda.empty_cache()
 
 
+def restores_rank_state(state: dict[str, Any], world_size: int) -> bool:
+    """Whether resuming ``state`` (an :meth:`ActiveIdTrainer.state_dict`) on ``world_size``
+    processes restores its per-rank part (env state, rollout carry, RNG streams), or starts
+    those fresh from the seed: a portable checkpoint has none, and one written by another number
+    of processes has a part per process it ran on. Checkpoints from before multi-process
+    training hold one rank's part at the top level."""
+    ranks = state["ranks"] if "ranks" in state else [None]
+    saved_world = int(state.get("world_size", 1))
+    return bool(ranks) and saved_world == world_size and len(ranks) == world_size
+
+
 def chirp_phase(t: torch.Tensor, base_hz: float, duration_s: float) -> torch.Tensor:
     """Phase (rad) at times ``t`` (s) of the ``sine`` baseline's chirp, whose frequency sweeps
     linearly from 0.2 to 2 x ``base_hz`` over ``duration_s``: the integral of
@@ -945,19 +956,16 @@ class ActiveIdTrainer:
         # Checkpoints from before multi-process training hold one rank's part at the top level.
         legacy = ("torch_rng", "cuda_rng", "env", "carry")
         ranks = state["ranks"] if "ranks" in state else [{k: state[k] for k in legacy}]
-        saved_world = int(state.get("world_size", 1))
-        if not ranks:
-            if distributed.is_main():
+        if not restores_rank_state(state, self.world_size):
+            if not ranks and distributed.is_main():
                 print("portable checkpoint (no env state): envs and RNG streams start fresh")
-        elif saved_world != self.world_size or len(ranks) != self.world_size:
-            if distributed.is_main():
+            elif distributed.is_main():
                 warnings.warn(
-                    f"checkpoint written by {saved_world} process(es), resumed on "
-                    f"{self.world_size}: networks, optimizer, iteration and frames restored; envs, "
-                    "rollout carry and RNG streams start fresh",
+                    f"checkpoint written by {int(state.get('world_size', 1))} process(es), "
+                    f"resumed on {self.world_size}: networks, optimizer, iteration and frames "
+                    "restored; envs, rollout carry and RNG streams start fresh",
                     stacklevel=2,
                 )
-        if not ranks or saved_world != self.world_size or len(ranks) != self.world_size:
             seed = distributed.rank_seed(self.cfg.seed + self.iteration)
             torch.manual_seed(seed)
             self.env.set_seed(seed)

@@ -61,6 +61,10 @@ def identification_reward(
     return 0.5 * (torch.exp(-l_joint / temperature) + torch.exp(-l_general / temperature))
 
 
+#: Key fields whose ``"next"`` entry may be read from the root one (constant within an episode).
+_EPISODE_CONSTANT_FIELDS = ("true_joint", "true_general", "joint_mask")
+
+
 class IdentificationReward(TensorDictModuleBase):
     """Write r_id into a collected rollout (no gradient).
 
@@ -278,7 +282,7 @@ class IdentificationReward(TensorDictModuleBase):
         names = ("pred_joint", "pred_general", "true_joint", "true_general", "joint_mask")
         inputs = TensorDict(
             {
-                name: self._get(tensordict, getattr(k, name), name.startswith(("true", "joint")))
+                name: self._get(tensordict, getattr(k, name), name in _EPISODE_CONSTANT_FIELDS)
                 for name in names
             },
             batch_size=tensordict.batch_size,

@@ -41,7 +41,7 @@ from activeid import distributed
 from activeid.checkpoint import StopRequest, load_run_checkpoint, save_checkpoint
 from activeid.config import ConfigError, changed_keys, load_cfg, saved_cfg
 from activeid.robots.builder import RobotModelError
-from activeid.training import ActiveIdTrainer
+from activeid.training import ActiveIdTrainer, restores_rank_state
 
 CONFIG = Path(__file__).resolve().parent / "configs" / "ppo_active_id.yaml"
 SUMMARY = ("reward_id", "mse_joint", "mse_general", "steps_per_s")
@@ -116,9 +116,8 @@ def _check_resumable(state: dict, cfg: DictConfig, path: str) -> None:
     seed may change where the envs and RNG streams start fresh, seeded from it (a portable
     checkpoint, or one written by another number of processes)."""
     saved = OmegaConf.create(state["config"])
-    ranks = state.get("ranks")
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    fresh = ranks == [] or (ranks is not None and int(state.get("world_size", 1)) != world)
+    # Before distributed.init: the process count torchrun gives.
+    fresh = not restores_rank_state(state, int(os.environ.get("WORLD_SIZE", "1")))
     for key, why in _FIXED_ON_RESUME.items():
         if key == "seed" and fresh:
             continue
@@ -211,7 +210,7 @@ def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim]:
     made: list[Path] = []
     if cfg.checkpoint_path:  # found now, not at the first checkpoint after hours of training
         folder = Path(cfg.checkpoint_path).parent
-        made = [p for p in (folder, *folder.parents) if not p.exists()][::-1]
+        made = _missing_folders(folder)
         _check_writable(folder, "checkpoint_path", cfg.checkpoint_path)
     try:
         cfg, claim = _claim_free_folder(cfg)
@@ -222,6 +221,12 @@ def _in_a_fresh_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim]:
             f"logger.log_dir={cfg.logger.log_dir}: cannot create the run's folder there "
             f"({err.strerror or type(err).__name__}); choose another logger.log_dir"
         ) from err
+
+
+def _missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and its parents that do not exist yet, outermost first: what making it creates
+    (and what :meth:`_FolderClaim.release` may remove again)."""
+    return [p for p in (folder, *folder.parents) if not p.exists()][::-1]
 
 
 def _check_writable(folder: Path, key: str, value: str) -> None:
@@ -245,7 +250,7 @@ def _claim_free_folder(cfg: DictConfig) -> tuple[DictConfig, _FolderClaim]:
         folder = root / free
         if folder.exists() and not folder.is_dir():  # a file of that name
             continue
-        missing = [p for p in (folder, *folder.parents) if not p.exists()][::-1]
+        missing = _missing_folders(folder)
         folder.mkdir(parents=True, exist_ok=True)
         claim_file = folder / "config.yaml"
         try:

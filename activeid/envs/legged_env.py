@@ -257,14 +257,14 @@ class LeggedEnv(EnvBase):
 
         cfg = cfg or EnvCfg()
         try:
-            torch.device(device)
+            torch_device = torch.device(device)
         except (RuntimeError, TypeError) as err:
             raise ValueError(
                 f"device={device!r} is not a torch device: use 'cpu' or 'cuda'"
             ) from err
         if seed is not None and not isinstance(seed, numbers.Integral):
             raise TypeError(f"seed={seed!r} must be an int (or None: a fresh seed)")
-        if torch.device(device).type == "cuda" and not torch.cuda.is_available():
+        if torch_device.type == "cuda" and not torch.cuda.is_available():
             raise RuntimeError(
                 f"device={device!r} was asked for but CUDA is not available (torch "
                 f"{torch.__version__}); use device='cpu' (backend='warp' also runs on warp's "
@@ -287,7 +287,7 @@ class LeggedEnv(EnvBase):
                 "step resets its done envs itself, from the device pool); got "
                 f"auto_reset={cfg.auto_reset}, pool_size={cfg.pool_size}"
             )
-        super().__init__(device=torch.device(device), batch_size=torch.Size([cfg.num_envs]))
+        super().__init__(device=torch_device, batch_size=torch.Size([cfg.num_envs]))
         self.cfg = cfg
         self.num_envs = cfg.num_envs
         self.backend_name = backend
