@@ -19,8 +19,12 @@ nominal descriptions (policy inputs) and the true ones (identification targets).
 Normalization is affine and the same for every robot: ``normalized = (physical - offset) / scale``,
 except for masses and inertias of links, which span orders of magnitude and are normalized in
 log10: ``normalized = (log10(physical) - offset) / scale`` (units marked ``log10`` below).
-The constants map the default extreme randomization ranges to roughly [-1, 1], so that the
-identification MSE weighs every field alike. (The authors' URMA code uses fixed divisors in the
+The constants map each field's values over the four robots under the default extreme
+randomization to roughly [-1, 1] (the extreme samples reach about +-2: kd, trunk inertia). That
+is a common scale, not an equal weight in the identification MSE: a field that spreads little
+within one robot (a joint's nominal position, ±0.3 rad of a ±pi scale) adds little to it, and the
+four friction-like fields (damping, rotor inertia, stiction, stiffness), sampled over their whole
+ranges, add most. (The authors' URMA code uses fixed divisors in the
 same spirit, e.g. torque / 800 - 1; ours are tighter because they double as regression targets.
 Positions, joint anchors and COMs, are trunk-frame metres over a fixed scale, not relative to
 the robot's bounding box as there: the box's dimensions are themselves a target.)

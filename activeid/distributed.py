@@ -249,7 +249,8 @@ def standardize(x: torch.Tensor, eps: float = torch.finfo(torch.float).resolutio
     xd = x.detach().double()
     stats = torch.stack(
         [
-            torch.tensor(float(x.numel()), dtype=torch.float64, device=x.device),
+            # A fill, not a host -> device copy: this runs inside the captured update step.
+            xd.new_full((), float(x.numel())),
             xd.sum(),
             xd.square().sum(),
         ]

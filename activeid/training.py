@@ -103,15 +103,29 @@ def release_memory(device: str | torch.device) -> None:
         torch.cuda.empty_cache()
 
 
-def restores_rank_state(state: dict[str, Any], world_size: int) -> bool:
+def restores_rank_state(
+    state: dict[str, Any],
+    world_size: int,
+    device: str | torch.device | None = None,
+    backend: str | None = None,
+) -> bool:
     """Whether resuming ``state`` (an :meth:`ActiveIdTrainer.state_dict`) on ``world_size``
     processes restores its per-rank part (env state, rollout carry, RNG streams), or starts
-    those fresh from the seed: a portable checkpoint has none, and one written by another number
-    of processes has a part per process it ran on. Checkpoints from before multi-process
-    training hold one rank's part at the top level."""
+    those fresh from the seed: a portable checkpoint has none, one written by another number
+    of processes has a part per process it ran on, and one written on another kind of device
+    (``device``: the resuming run's, e.g. a CPU run resumed on CUDA) or with another simulator
+    ``backend`` holds generator states and simulator snapshots of the other kind (None: not
+    compared). Checkpoints from before multi-process training hold one rank's part at the top
+    level."""
     ranks = state["ranks"] if "ranks" in state else [None]
     saved_world = int(state.get("world_size", 1))
-    return bool(ranks) and saved_world == world_size and len(ranks) == world_size
+    if not (ranks and saved_world == world_size and len(ranks) == world_size):
+        return False
+    saved = state.get("config", {})
+    if device is not None and "device" in saved:
+        if torch.device(saved["device"]).type != torch.device(device).type:
+            return False
+    return backend is None or saved.get("backend", backend) == backend
 
 
 def chirp_phase(t: torch.Tensor, base_hz: float, duration_s: float) -> torch.Tensor:
@@ -511,9 +525,11 @@ class ActiveIdTrainer:
         self.iteration = 0
         self.frames = 0
         self.carry = self.env.reset()
+        # Drawn on the CPU (the env's generator), kept on the device: copied at every step, it
+        # would make each step of the sine baseline wait for the GPU.
         self._sine_phase = (
             torch.rand(self.base_env.max_joints, generator=self.base_env.rng) * math.tau
-        )
+        ).to(self.device)
 
     # ----------------------------------------------------------------------------- collection
     def _passive_action(self, td: TensorDictBase) -> torch.Tensor:
@@ -525,7 +541,7 @@ class ActiveIdTrainer:
         if self.actions == "sine":
             t = td.get(keys.STEP_COUNT).float() * CONTROL_DT  # (N, 1) seconds
             phase = chirp_phase(t, self.cfg.eval.sine_frequency_hz, self.cfg.env.episode_length_s)
-            return 0.5 * torch.sin(phase + self._sine_phase.to(self.device))
+            return 0.5 * torch.sin(phase + self._sine_phase)
         raise ValueError(
             f"unknown action source {self.actions!r}; choose policy, hold, random or sine"
         )
@@ -773,15 +789,24 @@ class ActiveIdTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         distributed.all_reduce_grads(self.params)  # mean over ranks (no-op in one process)
-        norms = {
-            name: torch.nn.utils.clip_grad_norm_(group, cfg.optim.max_grad_norm).detach().float()
-            for name, group in self.clip_groups.items()
-        }
+        norms = {name: self._clip(group) for name, group in self.clip_groups.items()}
         self.optimizer.step()
         out = {k: v.detach().float().mean() for k, v in losses.items()}
         out["grad_norm"] = torch.linalg.vector_norm(torch.stack(list(norms.values())))
         out.update({f"grad_norm_{name}": norm for name, norm in norms.items()})
         return TensorDict(out, batch_size=[], device=self.device)
+
+    def _clip(self, group: list[torch.nn.Parameter]) -> torch.Tensor:
+        """Clip the gradients of one network's parameters to ``optim.max_grad_norm``; returns
+        their norm before clipping (float32, on the trainer's device). A network the loss does not
+        reach (the critic with ``loss.critic_coef=0``) has no gradients: its norm is a zero made
+        on the device, where ``clip_grad_norm_`` would return a CPU tensor (that cannot be stacked
+        with CUDA ones, nor copied inside a CUDA-graph capture)."""
+        grads = [p for p in group if p.grad is not None]
+        if not grads:
+            return torch.zeros((), device=self.device)
+        norm = torch.nn.utils.clip_grad_norm_(grads, self.cfg.optim.max_grad_norm)
+        return norm.detach().float()
 
     def _recurrent_keys(self) -> list:
         """Root keys of recurrent states whose ``"next"`` value becomes the next step's root
@@ -956,14 +981,17 @@ class ActiveIdTrainer:
         # Checkpoints from before multi-process training hold one rank's part at the top level.
         legacy = ("torch_rng", "cuda_rng", "env", "carry")
         ranks = state["ranks"] if "ranks" in state else [{k: state[k] for k in legacy}]
-        if not restores_rank_state(state, self.world_size):
+        if not restores_rank_state(state, self.world_size, self.device, self.cfg.backend):
             if not ranks and distributed.is_main():
                 print("portable checkpoint (no env state): envs and RNG streams start fresh")
             elif distributed.is_main():
+                saved = state.get("config", {})
                 warnings.warn(
-                    f"checkpoint written by {int(state.get('world_size', 1))} process(es), "
-                    f"resumed on {self.world_size}: networks, optimizer, iteration and frames "
-                    "restored; envs, rollout carry and RNG streams start fresh",
+                    f"checkpoint written by {int(state.get('world_size', 1))} process(es) on "
+                    f"{saved.get('device', '?')} ({saved.get('backend', '?')}), resumed on "
+                    f"{self.world_size} on {self.device} ({self.cfg.backend}): networks, "
+                    "optimizer, iteration and frames restored; envs, rollout carry and RNG "
+                    "streams start fresh",
                     stacklevel=2,
                 )
             seed = distributed.rank_seed(self.cfg.seed + self.iteration)

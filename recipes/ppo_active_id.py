@@ -114,10 +114,12 @@ _FOLDER_KEYS = ("logger.log_dir", "logger.exp_name", "checkpoint_path")
 def _check_resumable(state: dict, cfg: DictConfig, path: str) -> None:
     """A one-line :class:`ConfigError` for a change of a :data:`_FIXED_ON_RESUME` setting. The
     seed may change where the envs and RNG streams start fresh, seeded from it (a portable
-    checkpoint, or one written by another number of processes)."""
+    checkpoint, or one written by another number of processes, on another kind of device or with
+    another backend)."""
     saved = OmegaConf.create(state["config"])
     # Before distributed.init: the process count torchrun gives.
-    fresh = not restores_rank_state(state, int(os.environ.get("WORLD_SIZE", "1")))
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    fresh = not restores_rank_state(state, world, cfg.device, cfg.backend)
     for key, why in _FIXED_ON_RESUME.items():
         if key == "seed" and fresh:
             continue

@@ -56,6 +56,9 @@
 #   tests    the GPU tests (CPU/GPU parity, graphs, masked resets), but the triton GRU ones (its
 #            first use compiles and autotunes for longer than the item may take; $TESTS_K, if set,
 #            replaces the -k selection);
+#   backend_tests  the warp backend's contract and CPU-MuJoCo parity tests (marked warp, not gpu) on
+#            CUDA: reset torques, snapshots, divergence and masked model writes (2 worlds: MuJoCo-Warp
+#            compiles the world-count kernels for it);
 #   savecache  warp's kernel cache into $OUT as warp_cache.tgz.NN parts (15 MiB each; what comes
 #            back is at most 64 MiB together), and inductor's (compile_step's compiled kernels) as
 #            inductor_cache.tgz.NN: copy them into .warp_cache/ here and carry that
@@ -155,6 +158,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
     contactpool) item env_contact_pool 300 20 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --nconmax 0 16 ;;
     envfull) item env_full "${FULL_TIMEOUT:-540}" 40 $eb --robots ${FULL_ROBOTS:-go2 g1} --num-envs ${FULL_ENVS:-8192 16384} --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --compile-step 1 ;;
+    backend_tests) item backend_tests "${BACKEND_TESTS_TIMEOUT:-150}" 100 python3 -P -m pytest -m warp --warp-device cuda -q -p no:logging --tb=short tests/backends/test_backend_contract.py tests/backends/test_backend_parity.py ;;
     tests) item gpu_tests "${TESTS_TIMEOUT:-240}" 150 python3 -P -m pytest -m gpu --warp-device cuda -q -p no:logging --tb=short -k "${TESTS_K:-not triton}" tests/activeid/test_env_gpu.py tests/backends/test_warp_backend.py tests/recipes/test_update_gpu.py ;;
     savecache)
       tar -C ~/.cache -czf - warp | split -b 15M -d - "$O/warp_cache.tgz."
@@ -164,7 +168,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
         tar -C "$(dirname "$ind")" -czf - "$(basename "$ind")" | split -b 15M -d - "$O/inductor_cache.tgz."
         echo "savecache inductor ($ind): $(du -ch "$O"/inductor_cache.tgz.* | tail -1)" >> "$O/timeline.txt"
       fi ;;
-    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step train_compile modules amp env contactpool envfull memory growth tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step train_compile modules amp env contactpool envfull memory growth tests backend_tests savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"

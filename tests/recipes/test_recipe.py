@@ -20,6 +20,7 @@ from activeid.training import (
     ActiveIdTrainer,
     join_repeated,
     physical_targets,
+    restores_rank_state,
     robot_minibatches,
     rollout_field_errors,
     select_rows,
@@ -271,6 +272,43 @@ def test_portable_checkpoint_resumes_networks_with_fresh_envs(tmp_path: Path) ->
     saved = trainer.optimizer.state_dict()["state"]
     assert saved  # Adam's moments and step counts, per parameter: equal to the bit
     torch.testing.assert_close(resumed.optimizer.state_dict()["state"], saved, rtol=0, atol=0)
+    resumed.iteration_step()
+    assert resumed.iteration == 2
+
+
+def test_restores_rank_state_needs_the_same_processes_device_kind_and_backend() -> None:
+    """A checkpoint's env state and RNG streams are restored only on as many processes, on the
+    same kind of device and with the same backend as wrote them (a CUDA generator's state does
+    not fit a CPU generator, nor a CPU MuJoCo snapshot a MuJoCo-Warp one); any index of a CUDA
+    device will do."""
+    state = {"world_size": 1, "ranks": [{}], "config": {"device": "cuda:0", "backend": "warp"}}
+    assert restores_rank_state(state, 1, "cuda", "warp")
+    assert restores_rank_state(state, 1, torch.device("cuda", 1), "warp")
+    assert restores_rank_state(state, 1)  # device and backend not compared
+    assert not restores_rank_state(state, 1, "cpu", "warp")
+    assert not restores_rank_state(state, 1, "cuda", "mujoco")
+    assert not restores_rank_state(state, 2, "cuda", "warp")
+    assert not restores_rank_state({**state, "ranks": []}, 1, "cuda", "warp")
+
+
+def test_checkpoint_from_another_device_kind_resumes_with_fresh_envs(tmp_path: Path) -> None:
+    """A checkpoint written on CUDA (its saved device, and the env's generator state that a CUDA
+    generator has) resumed on the CPU restores the networks and counters and starts the envs
+    and RNG streams fresh, with a warning that says why, instead of failing on the generator
+    state; the run then goes on."""
+    cfg = load_cfg(CONFIG, [*TINY, "collector.total_frames=128"])
+    trainer = ActiveIdTrainer(cfg)
+    trainer.iteration_step()
+    state = trainer.state_dict()
+    state["config"]["device"] = "cuda"
+    state["ranks"][0]["env"]["device_rng"] = torch.zeros(16, dtype=torch.uint8)  # a CUDA state's
+    save_checkpoint(tmp_path / "cuda.pt", state)
+    resumed = ActiveIdTrainer(cfg)
+    with pytest.warns(UserWarning, match=r"on cuda \(mujoco\), resumed on 1 on cpu \(mujoco\)"):
+        resumed.load_state_dict(load_checkpoint(tmp_path / "cuda.pt"))
+    assert resumed.iteration == 1 and resumed.frames == trainer.frames
+    for a, b in zip(trainer.params, resumed.params, strict=True):
+        assert torch.equal(a, b)
     resumed.iteration_step()
     assert resumed.iteration == 2
 

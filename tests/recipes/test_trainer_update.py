@@ -191,6 +191,29 @@ def test_ppo_settings_reach_the_loss(make_trainer: Callable[..., ActiveIdTrainer
     assert float(default.critic_coeff) == pytest.approx(1.0)
 
 
+def test_a_zero_critic_coefficient_leaves_the_critic_alone(
+    make_trainer: Callable[..., ActiveIdTrainer],
+) -> None:
+    """With ``loss.critic_coef=0`` the value loss reaches no parameter: the update steps the
+    actor and the identifier, leaves the critic's weights as they were, and logs a critic
+    gradient norm of 0 made on the trainer's device (beside the others, which it is stacked
+    with)."""
+    trainer = make_trainer("loss.critic_coef=0")
+    batch, _ = _scored_rollout(trainer)
+    critic = [p.detach().clone() for p in trainer.critic.parameters()]
+    actor = [p.detach().clone() for p in trainer.actor.parameters()]
+    out = trainer.minibatch_step(training.select_rows(trainer.update_batch(batch), torch.arange(2)))
+    assert float(out["grad_norm_critic"]) == 0.0
+    assert out["grad_norm_critic"].device == out["grad_norm_actor"].device == trainer.device
+    assert float(out["grad_norm_actor"]) > 0 and float(out["grad_norm_identifier"]) > 0
+    for p, q in zip(trainer.critic.parameters(), critic, strict=True):
+        assert torch.equal(p, q)
+    moved = [not torch.equal(p, q) for p, q in zip(trainer.actor.parameters(), actor, strict=True)]
+    assert any(moved)
+    norms = torch.stack([out[f"grad_norm_{n}"] for n in ("identifier", "actor", "critic")])
+    torch.testing.assert_close(out["grad_norm"], torch.linalg.vector_norm(norms))
+
+
 def test_steps_per_s_counts_the_whole_iteration(
     make_trainer: Callable[..., ActiveIdTrainer], monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -52,8 +52,10 @@ def _rows(batch, start: int, stop: int):
 def test_graph_update_steps_match_eager_steps_and_read_the_lr(gru: str) -> None:
     """Six minibatch steps replayed from a CUDA graph (three warm-up, capture, replays) give the
     eager steps' losses and parameters; the replay reads the learning rate set after capture."""
-    eager = _trainer(f"identifier.recurrent_backend={gru}")
+    # The warp overlay turns the graphed update on: the reference must turn it off.
+    eager = _trainer(f"identifier.recurrent_backend={gru}", "update_cudagraph=false")
     graph = _trainer(f"identifier.recurrent_backend={gru}", "update_cudagraph=true")
+    assert eager._graph_step is None
     for a, b in zip(eager.params, graph.params, strict=True):
         assert torch.equal(a, b)  # same seed, same initial weights
     batch = _update_batch(eager)
@@ -76,12 +78,28 @@ def test_graph_update_steps_match_eager_steps_and_read_the_lr(gru: str) -> None:
         assert torch.equal(p, q)
 
 
+@pytest.mark.parametrize("graphed", [False, True])
+def test_update_without_a_critic_loss_steps_on_cuda(graphed: bool) -> None:
+    """With loss.critic_coef=0 the critic has no gradients: its norm (0) is made on the GPU, so
+    the eager step stacks it with the others and the graphed step captures (a CPU norm failed
+    both)."""
+    trainer = _trainer(f"update_cudagraph={str(graphed).lower()}", "loss.critic_coef=0")
+    batch = _update_batch(trainer)
+    critic = [p.detach().clone() for p in trainer.critic.parameters()]
+    for cut in [(0, 4), (4, 8)] * 3:
+        out = trainer.minibatch_step(_rows(batch, *cut))
+    assert (trainer._graph_step is not None) == graphed, "the capture failed"
+    assert float(out["grad_norm_critic"]) == 0.0 and float(out["grad_norm_actor"]) > 0
+    for p, q in zip(trainer.critic.parameters(), critic, strict=True):
+        assert torch.equal(p, q)
+
+
 def test_graph_step_by_robot_groups_matches_the_padded_eager_step() -> None:
     """The captured step with loss.robot_groups (each robot's rows on its own joints, static
     slices in the graph) gives the padded eager step's losses and parameters (in full fp32: with
     TF32 the two layouts' products round differently; parameters whose gradients are near zero
     may still differ by Adam's rounding, see below)."""
-    eager = _trainer("identifier.recurrent_backend=scan", "tf32=false")
+    eager = _trainer("identifier.recurrent_backend=scan", "update_cudagraph=false", "tf32=false")
     graph = _trainer(
         "identifier.recurrent_backend=scan",
         "update_cudagraph=true",
