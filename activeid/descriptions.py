@@ -163,9 +163,23 @@ def _geom_world_half_extents(
     rotated foot spheres (MuJoCo size convention: sphere ``r``; capsule, cylinder ``r, h``).
     Each type's formula runs on that type's geoms only.
     """
+    return _grouped_half_extents(_type_groups(geom_type, size.device), size, rot)
+
+
+def _type_groups(geom_type: torch.Tensor, device: torch.device) -> list[tuple[int, torch.Tensor]]:
+    """The geoms of each type among ``geom_type`` ``(G,)``: ``(type, their indices on device)``."""
+    return [
+        (kind, (geom_type == kind).nonzero()[:, 0].to(device))
+        for kind in geom_type.unique().tolist()
+    ]
+
+
+def _grouped_half_extents(
+    groups: list[tuple[int, torch.Tensor]], size: torch.Tensor, rot: torch.Tensor
+) -> torch.Tensor:
+    """:func:`_geom_world_half_extents` with the geoms' :func:`_type_groups` given."""
     ext = torch.empty(size.shape, dtype=size.dtype, device=size.device)
-    for kind in geom_type.unique().tolist():
-        idx = (geom_type == kind).nonzero()[:, 0].to(size.device)
+    for kind, idx in groups:
         ext.index_copy_(
             1, idx, _half_extents(kind, size.index_select(1, idx), rot.index_select(1, idx))
         )
@@ -198,12 +212,19 @@ class Descriptions:
         spawn_height: ``(N,)`` trunk height (m) at which the lowest collision geom touches the
             floor at the nominal pose with identity trunk orientation.
         bbox_min: ``(N, 3)`` lower corner of the bounding box in the trunk frame (m).
+        collider_pos: ``(N, C, 3)`` positions of the collision geoms at that pose (trunk frame).
+        collider_rot: ``(N, C, 3, 3)`` their orientations.
+        collider_size: ``(N, C, 3)`` their sizes (MuJoCo's ``geom_size``). With the joint
+            anchors and axes of :attr:`joint`, what :class:`StartHeight` needs.
     """
 
     joint: torch.Tensor
     general: torch.Tensor
     spawn_height: torch.Tensor
     bbox_min: torch.Tensor
+    collider_pos: torch.Tensor
+    collider_rot: torch.Tensor
+    collider_size: torch.Tensor
 
 
 def describe(robot: "RobotModel", sample: "EmbodimentSample", truth: "TensorDict") -> Descriptions:  # noqa: F821, UP037
@@ -260,9 +281,8 @@ def describe(robot: "RobotModel", sample: "EmbodimentSample", truth: "TensorDict
         "ngab,ngb->nga", rot_g, sample.geom_pos.index_select(1, collider)
     )
     geom_type = robot.nominal["geom_type"][collider]
-    world_ext = _geom_world_half_extents(
-        geom_type, sample.geom_size.index_select(1, collider), g_rot
-    )
+    g_size = sample.geom_size.index_select(1, collider)
+    world_ext = _geom_world_half_extents(geom_type, g_size, g_rot)
     lo = torch.cat([(g_pos - world_ext), anchor], dim=1).amin(dim=1)
     hi = torch.cat([(g_pos + world_ext), anchor], dim=1).amax(dim=1)
     general = torch.cat(
@@ -279,4 +299,105 @@ def describe(robot: "RobotModel", sample: "EmbodimentSample", truth: "TensorDict
         dim=-1,
     )
     spawn = -(g_pos[..., 2] - world_ext[..., 2]).amin(dim=1)
-    return Descriptions(joint=joint, general=general, spawn_height=spawn, bbox_min=lo)
+    return Descriptions(
+        joint=joint,
+        general=general,
+        spawn_height=spawn,
+        bbox_min=lo,
+        collider_pos=g_pos,
+        collider_rot=g_rot,
+        collider_size=g_size,
+    )
+
+
+#: Entries of :func:`activeid.pool.embodiment_targets` (with ``start_geometry``) that
+#: :class:`StartHeight` reads besides the joint descriptions.
+START_GEOMETRY_KEYS = ("collider_pos", "collider_rot", "collider_size")
+
+
+class StartHeight:
+    """Trunk height (m) at which a robot's lowest collision geom touches the floor when its joints
+    start moved by ``delta`` from the nominal pose (trunk orientation the identity): the
+    :attr:`Descriptions.spawn_height` of that start pose, for starts scattered around the nominal
+    pose (``init_joint_noise``), which the nominal pose's height would sink into the floor.
+
+    Forward kinematics in torch from the nominal pose's geometry: each hinge turns its subtree
+    about its nominal anchor and axis, composed from the trunk outwards (MuJoCo's body order puts
+    parents first), so it runs on the device, batched, without host work (inside CUDA graphs).
+
+    Args:
+        robot: The robot's :class:`~activeid.robots.model.RobotModel`.
+        device: The device its inputs live on besides the CPU (the env's): its constants are
+            copied there once, here, so that calls (also traced or captured ones) copy nothing.
+    """
+
+    def __init__(self, robot: "RobotModel", device: torch.device | str = "cpu") -> None:  # noqa: F821, UP037
+        joints_of: dict[int, list[int]] = {}
+        for j, b in enumerate(robot.joint_body.tolist()):
+            joints_of.setdefault(b, []).append(j)
+        #: Per joint, the joint whose motion carries its anchor (-1: none, it sits on the trunk).
+        self.previous: list[int] = []
+        moved_by = [-1] * len(robot.body_parent)  # the last joint that moves each body
+        for b, parent in enumerate(robot.body_parent.tolist()):
+            if parent >= b:
+                raise ValueError(f"{robot.name}: body {b}'s parent {parent} does not precede it")
+            last = moved_by[parent] if parent >= 0 else -1
+            for j in joints_of.get(b, []):
+                self.previous.append(last)
+                last = j
+            moved_by[b] = last
+        if sorted(j for js in joints_of.values() for j in js) != list(range(len(self.previous))):
+            raise ValueError(f"{robot.name}: joints are not in body order")
+        collider = torch.as_tensor(robot.geom_is_collider).nonzero()[:, 0]
+        num_joints = len(self.previous)
+        # The trunk's geoms read the identity, stored after the joints' transforms.
+        self._geom_joint = torch.tensor(
+            [
+                moved_by[b] if moved_by[b] >= 0 else num_joints
+                for b in robot.geom_body[collider.numpy()].tolist()
+            ]
+        )
+        geom_type = robot.nominal["geom_type"][collider]
+        self.device = torch.device(device)
+        self._cpu = (self._geom_joint, _type_groups(geom_type, torch.device("cpu")))
+        self._on_device = (self._geom_joint.to(self.device), _type_groups(geom_type, self.device))
+
+    def _on(self, device: torch.device) -> tuple[torch.Tensor, list[tuple[int, torch.Tensor]]]:
+        """The geoms' joint indices and type groups on ``device`` (the CPU or :attr:`device`;
+        compared by type: ``cuda`` and ``cuda:0`` are one device here)."""
+        if device.type == self.device.type:
+            return self._on_device
+        if device.type == "cpu":
+            return self._cpu
+        raise ValueError(f"StartHeight was made for {self.device}; its input is on {device}")
+
+    def __call__(self, entries: dict[str, torch.Tensor], delta: torch.Tensor) -> torch.Tensor:
+        """Heights ``(N,)`` for joint offsets ``delta`` ``(N, J)`` (rad) from the nominal pose of
+        the embodiments ``entries`` (``joint_phys`` and :data:`START_GEOMETRY_KEYS`, as
+        :func:`activeid.pool.embodiment_targets` gives them, or a pool gather of them)."""
+        joint = entries["joint_phys"]
+        geom_joint, groups = self._on(joint.device)
+        anchor = joint[..., JOINT_SLICES["position"]]
+        axis = joint[..., JOINT_SLICES["axis"]]
+        half = 0.5 * delta.to(joint.dtype)
+        turn = quat_to_matrix(torch.cat([half.cos()[..., None], half.sin()[..., None] * axis], -1))
+        shift = anchor - (turn @ anchor[..., None])[..., 0]  # the anchors stay in place
+        rots: list[torch.Tensor] = []
+        shifts: list[torch.Tensor] = []
+        for j, p in enumerate(self.previous):
+            if p < 0:
+                rots.append(turn[:, j])
+                shifts.append(shift[:, j])
+            else:
+                rots.append(rots[p] @ turn[:, j])
+                shifts.append((rots[p] @ shift[:, j, :, None])[..., 0] + shifts[p])
+        n = joint.shape[0]
+        rots.append(torch.eye(3, dtype=joint.dtype, device=joint.device).expand(n, 3, 3))
+        shifts.append(joint.new_zeros(n, 3))
+        rot_g = torch.stack(rots, 1).index_select(1, geom_joint)
+        shift_g = torch.stack(shifts, 1).index_select(1, geom_joint)
+        pos = (rot_g @ entries["collider_pos"][..., None])[..., 0] + shift_g
+        ext = _grouped_half_extents(
+            groups, entries["collider_size"], rot_g @ entries["collider_rot"]
+        )
+        return -(pos[..., 2] - ext[..., 2]).amin(dim=1)

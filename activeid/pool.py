@@ -19,6 +19,7 @@ would compute the same quantities in float32 with ``set_const``.
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Sequence
 
 import mujoco
@@ -26,7 +27,12 @@ import numpy as np
 import torch
 
 from activeid.backends.mujoco_cpu import run_in_chunks
-from activeid.descriptions import GENERAL_NORMALIZER, JOINT_NORMALIZER, describe
+from activeid.descriptions import (
+    GENERAL_NORMALIZER,
+    JOINT_NORMALIZER,
+    START_GEOMETRY_KEYS,
+    describe,
+)
 from activeid.ground_truth import GroundTruth
 from activeid.randomization import (
     DERIVED_FIELDS,
@@ -38,7 +44,10 @@ from activeid.robots.model import RobotModel
 
 
 def embodiment_targets(
-    robot: RobotModel, sample: EmbodimentSample, truth: GroundTruth
+    robot: RobotModel,
+    sample: EmbodimentSample,
+    truth: GroundTruth,
+    start_geometry: bool = False,
 ) -> dict[str, torch.Tensor]:
     """What the env keeps per embodiment of ``sample`` besides model fields: descriptions, ground
     truth and actuation parameters, float64 on the CPU.
@@ -46,11 +55,15 @@ def embodiment_targets(
     Keys: ``joint_phys``, ``joint_norm`` ``(N, J, Dj)``; ``general_phys``, ``general_norm``
     ``(N, Dg)``; ``total_mass (N, 1)``, ``com (N, 3)``, ``inertia (N, 3, 3)``; ``q_nominal``,
     ``max_torque``, ``max_velocity`` ``(N, J)``; ``jnt_range (N, J, 2)``; ``action_scale``,
-    ``spawn_height`` ``(N,)``.
+    ``spawn_height`` ``(N,)``; with ``start_geometry`` also the collision geoms at the nominal
+    pose (:data:`~activeid.descriptions.START_GEOMETRY_KEYS`), from which
+    :class:`~activeid.descriptions.StartHeight` finds the height of a start pose around it.
     """
     gt = truth.compute(sample)
     desc = describe(robot, sample, gt)
+    geometry = {key: getattr(desc, key) for key in START_GEOMETRY_KEYS} if start_geometry else {}
     return {
+        **geometry,
         "joint_phys": desc.joint,
         "joint_norm": JOINT_NORMALIZER.normalize(desc.joint),
         "general_phys": desc.general,
@@ -73,11 +86,13 @@ def embodiment_entries(
     truth: GroundTruth,
     scratch: mujoco.MjModel | None = None,
     derived_fields: Sequence[str] = DERIVED_FIELDS,
+    start_geometry: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Everything a reset writes for each embodiment of ``sample``: the
-    :func:`embodiment_targets` plus the model fields under ``field.<mujoco name>``
-    ``(N, *shape)``, float64 on the CPU, with the ``derived_fields`` as ``mj_setConst`` leaves
-    them (a derived field that is also sampled, such as a geom bound, takes the derived value)."""
+    :func:`embodiment_targets` (with ``start_geometry``) plus the model fields under
+    ``field.<mujoco name>`` ``(N, *shape)``, float64 on the CPU, with the ``derived_fields`` as
+    ``mj_setConst`` leaves them (a derived field that is also sampled, such as a geom bound,
+    takes the derived value)."""
     fields = sample.model_fields(robot)
     n = sample.batch_size[0]
     first = scratch if scratch is not None else copy.copy(robot.mjmodel)
@@ -98,7 +113,7 @@ def embodiment_entries(
     run_in_chunks(fill, n)
     out = {f"field.{k}": v for k, v in fields.items()}
     out.update({f"field.{k}": torch.from_numpy(v) for k, v in derived.items()})
-    out.update(embodiment_targets(robot, sample, truth))
+    out.update(embodiment_targets(robot, sample, truth, start_geometry))
     return out
 
 
@@ -120,6 +135,8 @@ class EmbodimentPool:
         device: Device of the entries.
         field_dtype: Dtype of the model-field entries (the backend's).
         derived_fields: The derived constants to precompute (the backend's ``derived_fields``).
+        start_geometry: Keep the entries' collision geometry too (:func:`embodiment_targets`),
+            for starts away from the nominal pose.
     """
 
     def __init__(
@@ -132,12 +149,16 @@ class EmbodimentPool:
         device: torch.device,
         field_dtype: torch.dtype,
         derived_fields: Sequence[str] = DERIVED_FIELDS,
+        start_geometry: bool = False,
     ) -> None:
         if size < 1:
             raise ValueError(f"pool size must be >= 1, got {size}")
         self.robot, self.sampler, self.truth = robot, sampler, truth
         self.size, self.device, self.field_dtype = size, device, field_dtype
         self.derived_fields = tuple(derived_fields)
+        #: Whether the entries hold their collision geometry (False after loading a pool saved
+        #: without it).
+        self.start_geometry = start_geometry
         self._scratch = copy.copy(robot.mjmodel)
         self._next = 0
         first = self._make(size, generator)
@@ -171,6 +192,7 @@ class EmbodimentPool:
             self.truth,
             self._scratch,
             self.derived_fields,
+            self.start_geometry,
         )
         out = {}
         for k, v in entries.items():
@@ -207,8 +229,19 @@ class EmbodimentPool:
         }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
-        """Restore :meth:`state_dict`."""
-        for k, v in state["entries"].items():  # type: ignore[union-attr]
+        """Restore :meth:`state_dict`. A pool saved without the collision geometry this one keeps
+        (by a version before it) restores the rest and clears :attr:`start_geometry`: its starts
+        then take the nominal pose's height, as when it was saved."""
+        saved: dict[str, torch.Tensor] = state["entries"]  # type: ignore[assignment]
+        for k, v in saved.items():
             self.entries[k].copy_(v.to(self.device))
+        if self.start_geometry and not all(key in saved for key in START_GEOMETRY_KEYS):
+            warnings.warn(
+                "the saved embodiment pool has no collision geometry (written before starts away "
+                "from the nominal pose were lifted clear of the floor): its starts keep the "
+                "nominal pose's height",
+                stacklevel=2,
+            )
+            self.start_geometry = False
         self._next = int(state["next"])  # type: ignore[arg-type]
         self.sampled = int(state["sampled"])  # type: ignore[arg-type]

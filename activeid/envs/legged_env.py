@@ -42,6 +42,7 @@ from activeid.descriptions import (
     GENERAL_NORMALIZER,
     JOINT_DESCRIPTION_DIM,
     JOINT_NORMALIZER,
+    StartHeight,
     describe,
 )
 from activeid.envs.graph import current_cuda_stream, recover_from_failed_capture
@@ -69,7 +70,12 @@ class EnvOptions:
         num_envs: Total number of envs N, split among the robots.
         episode_length_s: Episode length before truncation (s); 20 s = 1000 control steps.
         alive_reward: Reward per step while not terminated (0: the env gives no reward).
-        init_joint_noise: Uniform noise (rad) added to the nominal joint positions at reset.
+        init_joint_noise: Uniform noise (rad) added to the nominal joint positions at reset (clipped
+            to the joint range); the trunk then starts just above the floor at that pose. At 0
+            (the default) an episode starts at its embodiment's nominal pose, so its first joint
+            observations (``q - q_nom`` of the nominal robot) read the nominal-position offsets
+            exactly; noise hides them there. On CUDA with a pool, a positive value adds the start
+            pose's forward kinematics (a few small kernels per joint) to every pool reset.
         max_joint_velocity: A state with any |qvel| above this (rad/s, m/s) counts as exploded.
         pool_size: Embodiments pre-sampled per robot (:class:`~activeid.pool.EmbodimentPool`);
             resets then draw from the pool on the device, with no host work or synchronization.
@@ -185,6 +191,8 @@ class _RobotBlock:
     backend: object
     rows: slice
     pool: EmbodimentPool | None = None
+    #: With ``init_joint_noise``: the height of a start pose away from the nominal one.
+    start_height: StartHeight | None = None
     #: The robot's hinge ``qpos`` addresses on the backend's device (built once: a host ->
     #: device copy inside the step would wait for the GPU queue).
     qpos_index: torch.Tensor = field(init=False)
@@ -310,6 +318,9 @@ class LeggedEnv(EnvBase):
                     GroundTruth(model),
                     sim,
                     slice(start, start + count),
+                    start_height=(
+                        StartHeight(model, self.device) if cfg.init_joint_noise > 0 else None
+                    ),
                 )
             )
             start += count
@@ -485,6 +496,7 @@ class LeggedEnv(EnvBase):
                     self.device,
                     b.backend.dtype,
                     b.backend.derived_fields,
+                    start_geometry=b.start_height is not None,
                 )
 
     def refresh_pools(self, count: int | None = None) -> None:
@@ -547,23 +559,27 @@ class LeggedEnv(EnvBase):
         self,
         block: _RobotBlock,
         ids: torch.Tensor | None,
-        q_joint: torch.Tensor,
-        jnt_range: torch.Tensor,
-        spawn_height: torch.Tensor,
+        e: dict[str, torch.Tensor],
         noise: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Full-batch ``qpos``, ``qvel`` of ``block``'s simulator with rows ``ids`` (None: every
-        row) at the nominal pose (joints ``q_joint`` plus ``noise`` scaled by
-        ``init_joint_noise``, clipped to ``jnt_range``) and the trunk just above the floor (the
-        other rows are zeros)."""
+        row) at the nominal pose of the embodiments ``e`` (:func:`embodiment_targets` or a pool
+        gather, one row per reset row): joints at their nominal positions plus ``noise`` scaled
+        by ``init_joint_noise``, clipped to the joint range, and the trunk 5 mm above the floor
+        at that pose (:class:`~activeid.descriptions.StartHeight`); the other rows are zeros."""
         sim = block.backend
+        q_joint, spawn_height = e["q_nominal"], e["spawn_height"]
         if noise.numel():
-            q_joint = torch.minimum(
+            jnt_range = e["jnt_range"]
+            start = torch.minimum(
                 torch.maximum(
                     q_joint + (2 * noise - 1) * self.cfg.init_joint_noise, jnt_range[..., 0]
                 ),
                 jnt_range[..., 1],
             )
+            if block.start_height is not None and (block.pool is None or block.pool.start_geometry):
+                spawn_height = block.start_height(e, start - q_joint)
+            q_joint = start
         qpos = torch.zeros(sim.num_envs, sim.nq, dtype=sim.dtype, device=sim.device)
         height = (spawn_height + 0.005).to(sim.device, sim.dtype)
         q_joint = q_joint.to(sim.device, sim.dtype)
@@ -585,7 +601,9 @@ class LeggedEnv(EnvBase):
         if local.numel() == 0:
             return
         sample = block.sampler.sample(local.numel(), self.rng)
-        e = embodiment_targets(block.model, sample, block.truth)
+        e = embodiment_targets(
+            block.model, sample, block.truth, start_geometry=block.start_height is not None
+        )
         sim = block.backend
         sim.write_fields(
             sample.model_fields(block.model), env_ids=local.to(sim.device), recompute=True
@@ -604,9 +622,7 @@ class LeggedEnv(EnvBase):
         nominal pose with joint noise ``noise`` (:meth:`_joint_noise`, ``k`` rows)."""
         self._store_targets(block, e, local=local)
         sim = block.backend
-        qpos, qvel = self._nominal_state(
-            block, local, e["q_nominal"], e["jnt_range"], e["spawn_height"], noise
-        )
+        qpos, qvel = self._nominal_state(block, local, e, noise)
         mask = torch.zeros(sim.num_envs, dtype=torch.bool, device=sim.device)
         mask[local.to(sim.device)] = True
         sim.reset(mask, qpos, qvel)
@@ -719,9 +735,7 @@ class LeggedEnv(EnvBase):
         e = block.pool.gather(index)
         self._store_targets(block, e, mask=mask)
         fields = entry_model_fields(e)
-        qpos, qvel = self._nominal_state(
-            block, None, e["q_nominal"], e["jnt_range"], e["spawn_height"], noise
-        )
+        qpos, qvel = self._nominal_state(block, None, e, noise)
         return fields, qpos, qvel
 
     def _reset_rows(

@@ -803,6 +803,35 @@ def test_env_initial_joint_noise_is_symmetric_and_bounded() -> None:
     assert offset[inside].min() < -0.8 * noise and offset[inside].max() > 0.8 * noise
 
 
+def _floor_clearance(env: LeggedEnv) -> torch.Tensor:
+    """``(N,)`` MuJoCo's distance (m) from the floor to each env's nearest collision geom."""
+    b = env.blocks[0]
+    geoms = b.model.geom_ids[b.model.geom_is_collider].tolist()
+    out = []
+    for m, d in zip(b.backend.models, b.backend.datas, strict=True):
+        floor = int((m.geom_type == mujoco.mjtGeom.mjGEOM_PLANE).nonzero()[0][0])
+        out.append(min(mujoco.mj_geomDistance(m, d, floor, g, 1.0, None) for g in geoms))
+    return torch.tensor(out)
+
+
+@pytest.mark.parametrize("pool_size", [0, 8])
+@pytest.mark.parametrize("robot", ["go2", "g1"])
+def test_env_starts_away_from_the_nominal_pose_just_above_the_floor(
+    robot: str, pool_size: int
+) -> None:
+    """With joint noise, each start pose's trunk height is that pose's own (the nominal pose's
+    sank feet into the floor, up to 22 mm at 0.1 rad): the nearest collision geom is 5 mm above
+    the floor, as at the nominal pose, sampled afresh or drawn from a pool (float32 entries);
+    the joints did move away from the nominal pose."""
+    env = _make(8, robots=(robot,), init_joint_noise=0.2, pool_size=pool_size)
+    env.reset()
+    b = env.blocks[0]
+    q = b.backend.qpos[:, b.qpos_index].float()
+    assert (q - env.q_nominal[:, : b.model.num_joints]).abs().amax(-1).min() > 0.1
+    atol = 1e-7 if pool_size == 0 else 2e-5
+    torch.testing.assert_close(_floor_clearance(env), torch.full((8,), 0.005), rtol=0, atol=atol)
+
+
 def test_env_actuation_is_the_sampled_embodiments() -> None:
     """The env actuates with the embodiment its targets describe (nominal position, torque and
     velocity limits, action scale), and the torque limit reaches the model: from rest, the

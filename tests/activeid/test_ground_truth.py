@@ -25,6 +25,7 @@ from activeid.descriptions import (
     JOINT_NORMALIZER,
     JOINT_SLICES,
     Descriptions,
+    StartHeight,
     describe,
 )
 from activeid.randomization import EmbodimentSample, EmbodimentSampler, write_model_fields
@@ -347,6 +348,30 @@ def test_describe_matches_mujoco_geometry(
     _assert_descriptions_match_mujoco(
         robot, samples, describe(robot, samples, ground_truth.compute(samples))
     )
+
+
+def test_start_height_is_the_start_poses_spawn_height(
+    robot: RobotModel, samples: EmbodimentSample, ground_truth: GroundTruth
+) -> None:
+    """StartHeight of the nominal pose is the described spawn height; of joints moved by up to
+    0.3 rad from it, the height at which MuJoCo puts the nearest collision geom on the floor."""
+    from activeid.pool import embodiment_targets
+
+    e = embodiment_targets(robot, samples, ground_truth, start_geometry=True)
+    height = StartHeight(robot)
+    n, nj = samples.nominal_position.shape
+    torch.testing.assert_close(height(e, torch.zeros(n, nj)), e["spawn_height"], rtol=0, atol=1e-12)
+    delta = 0.3 * (2 * torch.rand(n, nj, generator=torch.Generator().manual_seed(2)) - 1)
+    start = height(e, delta)
+    colliders = robot.geom_ids[robot.geom_is_collider].tolist()
+    for i in range(n):
+        m, d = _mujoco_at_nominal_pose(robot, samples, i)
+        d.qpos[2] = float(start[i])
+        d.qpos[robot.qpos_adr] += delta[i].numpy()
+        mujoco.mj_forward(m, d)
+        floor = int((m.geom_type == mujoco.mjtGeom.mjGEOM_PLANE).nonzero()[0][0])
+        gap = min(mujoco.mj_geomDistance(m, d, floor, g, 1.0, None) for g in colliders)
+        assert abs(gap) < 1e-9, (i, gap)
 
 
 def _child_joint_counts(m: mujoco.MjModel, joint_ids: np.ndarray) -> np.ndarray:

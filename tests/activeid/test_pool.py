@@ -126,6 +126,27 @@ def test_pool_refresh_replaces_entries_and_state_resumes_exactly() -> None:
     assert torch.equal(first, roll())
 
 
+def test_pool_saved_without_collision_geometry_loads_and_starts_at_the_nominal_height() -> None:
+    """A pool saved before its entries held their collision geometry loads with a warning; its
+    starts then take the nominal pose's height (as in the run that saved it), not a height from
+    the fresh pool's own geometry, which belongs to other embodiments."""
+    from activeid.descriptions import START_GEOMETRY_KEYS
+
+    env = _pool_env()
+    state = env.get_state()
+    for pool_state in state["pools"]:
+        for key in START_GEOMETRY_KEYS:
+            del pool_state["entries"][key]
+    other = _pool_env(seed=5)
+    with pytest.warns(UserWarning, match="no collision geometry"):
+        other.set_state(state)
+    assert not any(b.pool.start_geometry for b in other.blocks)
+    other.reset()
+    b = other.blocks[0]
+    height = b.backend.qpos[:, 2].float()
+    torch.testing.assert_close(height, other.spawn_height[b.rows] + 0.005)
+
+
 def test_pool_refresh_goes_round_the_pool_and_resumes_where_it_was() -> None:
     """Refreshes replace the oldest entries in turn (3 then 3 more of 8, not the same 3 again),
     and a restored state continues the round where the saved run was."""
