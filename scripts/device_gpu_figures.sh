@@ -94,7 +94,11 @@
 # twenty-fourth (02:30 to 04:48 UTC; the warp backend now writes through write_model_fields: run `tests` first),
 # nor the twenty-fifth (17 calls, 05:00 to 07:28 UTC; env_throughput gained a host-side TorchRL-bound column), nor
 # the twenty-sixth (17 calls, 07:42 to 09:57 UTC), nor the twenty-seventh (18 calls, 10:10 to 12:37 UTC; its changes are host-side
-# checks: network input widths, the identification loss's input keys, a nonfinite_actions metric). Since the
+# checks: network input widths, the identification loss's input keys, a nonfinite_actions metric), nor the twenty-eighth
+# (from 12:52 UTC; a read of the CUDA path fixed a critic_coef=0 norm made on the CPU and a host copy in the captured
+# multi-process update, and made the GPU update tests' reference eager; starts with init_joint_noise now run the start
+# pose's kinematics in torch inside the pool resets and graph_step, which the GPU tests' noisy envs exercise; the new
+# `backend_tests` item runs the warp contract and parity tests on CUDA: call 5 is `tests backend_tests memory`). Since the
 # twenty-sixth: items stream their output into $OUT (a call cut at its limit keeps what ran), failed CUDA-graph captures and compiles warn in the item files, the update item takes
 # VARIANTS as quoted words (before, only the first of several ran), benchmark rows free the previous trainer first
 # (it inflated the next row's peak), and CPU-backend resets observe zero torque (warp already did): run `tests` first.
@@ -107,8 +111,9 @@
 # runs 4096 envs for 15 timed iterations, so it also gives the end-to-end rate and the peak with the new measure and
 # replaces `base` there; with ~450 s left at the start, GROWTH_ITERS=3 growth alone fits). With the precompiled
 # cache carried, `warm` is no longer needed first:
-#   0. TESTS_TIMEOUT=150 MEMORY_ENVS=16384 MEMORY_TIMEOUT=250 bash scripts/device_gpu_figures.sh tests memory
-#      (~400 s: with a start's ~300 s, what ~700 s of budget allows), then GROWTH_ITERS=8 GROWTH_TIMEOUT=170 growth
+#   0. TESTS_TIMEOUT=150 BACKEND_TESTS_TIMEOUT=110 MEMORY_ENVS=16384 MEMORY_TIMEOUT=230 \
+#      bash scripts/device_gpu_figures.sh tests backend_tests memory
+#      (~520 s: with a start's ~300 s, what ~850 s of budget allows), then GROWTH_ITERS=8 GROWTH_TIMEOUT=170 growth
 #      (growth was never measured: the earlier rows ran one timed iteration, whose growth column was 0 by construction)
 #   1. bash scripts/device_gpu_figures.sh base train_graph_step, then train_compile in the next call (together
 #      their limits, 540 s, leave no room in one call); four robots: graph_step now overlaps the robots' physics
