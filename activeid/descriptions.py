@@ -332,22 +332,24 @@ class StartHeight:
     """
 
     def __init__(self, robot: "RobotModel", device: torch.device | str = "cpu") -> None:  # noqa: F821, UP037
-        joints_of: dict[int, list[int]] = {}
-        for j, b in enumerate(robot.joint_body.tolist()):
-            joints_of.setdefault(b, []).append(j)
+        # One hinge per body (what the robot builder accepts): a joint turns its body's subtree.
+        joint_of = {b: j for j, b in enumerate(robot.joint_body.tolist())}
+        if len(joint_of) != len(robot.joint_body):
+            raise ValueError(f"{robot.name}: a body has more than one hinge joint")
         #: Per joint, the joint whose motion carries its anchor (-1: none, it sits on the trunk).
-        self.previous: list[int] = []
-        moved_by = [-1] * len(robot.body_parent)  # the last joint that moves each body
+        self.previous = [-1] * len(robot.joint_body)
+        moved_by = [-1] * len(robot.body_parent)  # the nearest joint at or above each body
         for b, parent in enumerate(robot.body_parent.tolist()):
             if parent >= b:
                 raise ValueError(f"{robot.name}: body {b}'s parent {parent} does not precede it")
-            last = moved_by[parent] if parent >= 0 else -1
-            for j in joints_of.get(b, []):
-                self.previous.append(last)
-                last = j
-            moved_by[b] = last
-        if sorted(j for js in joints_of.values() for j in js) != list(range(len(self.previous))):
-            raise ValueError(f"{robot.name}: joints are not in body order")
+            above = moved_by[parent] if parent >= 0 else -1
+            if b in joint_of:
+                self.previous[joint_of[b]] = above
+                moved_by[b] = joint_of[b]
+            else:
+                moved_by[b] = above
+        if any(p >= j for j, p in enumerate(self.previous)):
+            raise ValueError(f"{robot.name}: joints are not numbered parents first")
         collider = torch.as_tensor(robot.geom_is_collider).nonzero()[:, 0]
         num_joints = len(self.previous)
         # The trunk's geoms read the identity, stored after the joints' transforms.
@@ -384,7 +386,7 @@ class StartHeight:
         shift = anchor - (turn @ anchor[..., None])[..., 0]  # the anchors stay in place
         rots: list[torch.Tensor] = []
         shifts: list[torch.Tensor] = []
-        for j, p in enumerate(self.previous):
+        for j, p in enumerate(self.previous):  # p < j: checked at construction
             if p < 0:
                 rots.append(turn[:, j])
                 shifts.append(shift[:, j])

@@ -35,9 +35,9 @@ its own samples).
 Metrics are reduced over the ranks before they are logged (:func:`reduce_metrics`: means, counts
 summed); only rank 0 logs, prints and writes checkpoints, into which every rank's env state is
 gathered (:func:`gather_to_main`). Resuming restores networks, optimizer, iteration and frames at
-any world size; the per-rank env state, rollout carry and RNG streams only at the world size that
-wrote the checkpoint (otherwise fresh envs, with a warning; see
-:meth:`activeid.training.ActiveIdTrainer.load_state_dict`).
+any world size; the per-rank env state, rollout carry and RNG streams only at the world size (and
+on the kind of device and with the backend) that wrote the checkpoint (otherwise fresh envs, with
+a warning; see :meth:`activeid.training.ActiveIdTrainer.load_state_dict`).
 
 Outside ``torchrun`` (``WORLD_SIZE`` unset or 1) no process group exists, every collective here
 returns the local value and :func:`world_size` is 1, so single-process runs are unchanged.

@@ -221,25 +221,29 @@ class EmbodimentPool:
         return self._views(tables, index.shape[0])
 
     def state_dict(self) -> dict[str, object]:
-        """The pool's contents and refresh pointer (for exact resume)."""
+        """The pool's contents and refresh pointer (for exact resume); the collision geometry only
+        where the entries hold it (:attr:`start_geometry`)."""
+        skip = () if self.start_geometry else START_GEOMETRY_KEYS
         return {
-            "entries": {k: v.cpu() for k, v in self.entries.items()},
+            "entries": {k: v.cpu() for k, v in self.entries.items() if k not in skip},
             "next": self._next,
             "sampled": self.sampled,
         }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
-        """Restore :meth:`state_dict`. A pool saved without the collision geometry this one keeps
-        (by a version before it) restores the rest and clears :attr:`start_geometry`: its starts
-        then take the nominal pose's height, as when it was saved."""
+        """Restore :meth:`state_dict`. Saved collision geometry this pool does not keep is left
+        out. A pool saved without the geometry this one keeps (by a version before it, or with
+        ``init_joint_noise=0``) restores the rest and clears :attr:`start_geometry`: its starts
+        then take the nominal pose's height."""
         saved: dict[str, torch.Tensor] = state["entries"]  # type: ignore[assignment]
         for k, v in saved.items():
-            self.entries[k].copy_(v.to(self.device))
+            if k in self.entries:
+                self.entries[k].copy_(v.to(self.device))
         if self.start_geometry and not all(key in saved for key in START_GEOMETRY_KEYS):
             warnings.warn(
-                "the saved embodiment pool has no collision geometry (written before starts away "
-                "from the nominal pose were lifted clear of the floor): its starts keep the "
-                "nominal pose's height",
+                "the saved embodiment pool has no collision geometry (saved by an earlier version "
+                "or with env.init_joint_noise=0): starts away from the nominal pose take the "
+                "nominal pose's height, which may put feet into the floor",
                 stacklevel=2,
             )
             self.start_geometry = False

@@ -951,9 +951,10 @@ class ActiveIdTrainer:
         """Restore :meth:`state_dict` (``networks_only``: weights only, for evaluation).
 
         On every rank: networks, optimizer, iteration and frames. The rank's env state, carry and
-        RNG states only when the checkpoint was written by as many processes as now run; on another
-        world size the envs start fresh (seeded from ``seed + iteration`` and the rank), with a
-        warning, and the run goes on from the restored networks.
+        RNG states only when the checkpoint was written by as many processes as now run, on the
+        same kind of device and with the same backend (:func:`restores_rank_state`); otherwise
+        the envs start fresh (seeded from ``seed + iteration`` and the rank), with a warning, and
+        the run goes on from the restored networks.
         """
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])

@@ -566,7 +566,8 @@ class LeggedEnv(EnvBase):
         row) at the nominal pose of the embodiments ``e`` (:func:`embodiment_targets` or a pool
         gather, one row per reset row): joints at their nominal positions plus ``noise`` scaled
         by ``init_joint_noise``, clipped to the joint range, and the trunk 5 mm above the floor
-        at that pose (:class:`~activeid.descriptions.StartHeight`); the other rows are zeros."""
+        at that pose (:class:`~activeid.descriptions.StartHeight`; at the nominal pose's height
+        from a pool loaded without collision geometry); the other rows are zeros."""
         sim = block.backend
         q_joint, spawn_height = e["q_nominal"], e["spawn_height"]
         if noise.numel():

@@ -350,28 +350,64 @@ def test_describe_matches_mujoco_geometry(
     )
 
 
-def test_start_height_is_the_start_poses_spawn_height(
-    robot: RobotModel, samples: EmbodimentSample, ground_truth: GroundTruth
-) -> None:
+def _assert_start_height_matches_mujoco(
+    robot: RobotModel, samples: EmbodimentSample, ground_truth: GroundTruth, amplitude: float
+) -> list[int]:
     """StartHeight of the nominal pose is the described spawn height; of joints moved by up to
-    0.3 rad from it, the height at which MuJoCo puts the nearest collision geom on the floor."""
+    ``amplitude`` rad from it, the height at which MuJoCo puts the nearest collision geom on the
+    floor. Returns each sample's nearest geom (MuJoCo id) at its start pose."""
     from activeid.pool import embodiment_targets
 
     e = embodiment_targets(robot, samples, ground_truth, start_geometry=True)
     height = StartHeight(robot)
     n, nj = samples.nominal_position.shape
     torch.testing.assert_close(height(e, torch.zeros(n, nj)), e["spawn_height"], rtol=0, atol=1e-12)
-    delta = 0.3 * (2 * torch.rand(n, nj, generator=torch.Generator().manual_seed(2)) - 1)
+    delta = amplitude * (2 * torch.rand(n, nj, generator=torch.Generator().manual_seed(2)) - 1)
     start = height(e, delta)
     colliders = robot.geom_ids[robot.geom_is_collider].tolist()
+    nearest = []
     for i in range(n):
         m, d = _mujoco_at_nominal_pose(robot, samples, i)
         d.qpos[2] = float(start[i])
         d.qpos[robot.qpos_adr] += delta[i].numpy()
         mujoco.mj_forward(m, d)
         floor = int((m.geom_type == mujoco.mjtGeom.mjGEOM_PLANE).nonzero()[0][0])
-        gap = min(mujoco.mj_geomDistance(m, d, floor, g, 1.0, None) for g in colliders)
-        assert abs(gap) < 1e-9, (i, gap)
+        gaps = [mujoco.mj_geomDistance(m, d, floor, g, 1.0, None) for g in colliders]
+        assert abs(min(gaps)) < 1e-9, (i, min(gaps))
+        nearest.append(colliders[int(np.argmin(gaps))])
+    return nearest
+
+
+def test_start_height_is_the_start_poses_spawn_height(
+    robot: RobotModel, samples: EmbodimentSample, ground_truth: GroundTruth
+) -> None:
+    """StartHeight agrees with MuJoCo for each robot's start poses up to 0.3 rad from the nominal
+    pose (see :func:`_assert_start_height_matches_mujoco`)."""
+    _assert_start_height_matches_mujoco(robot, samples, ground_truth, 0.3)
+
+
+def test_start_height_with_welded_bodies_and_a_low_trunk_geom_matches_mujoco(
+    tmp_path: Path,
+) -> None:
+    """StartHeight agrees with MuJoCo for the welded-bodies robot (joint-less bodies on the trunk
+    and between hinges, a hinge with a ``ref``) with a belly sphere on the trunk just above the
+    feet: for some start poses the legs swing up and the trunk's geom is the nearest one, which
+    moves with the trunk, not with any joint."""
+    belly = '<geom name="belly" type="sphere" pos="0 0 -0.27" size="0.02" mass="0.1"/>'
+    path = tmp_path / "belly.xml"
+    path.write_text(
+        _WELDED_MJCF.replace(
+            '<joint name="left_knee" axis="1 0 0"',
+            '<joint name="left_knee" ref="0.4" axis="1 0 0"',
+        ).replace('<freejoint name="root"/>', f'<freejoint name="root"/>\n      {belly}')
+    )
+    robot = load_robot_model(
+        get_robot(str(path), foot_geoms=("left_foot", "right_foot"), max_torque=5.0)
+    )
+    samples = EmbodimentSampler(robot).sample(NUM_SAMPLES, torch.Generator().manual_seed(3))
+    nearest = _assert_start_height_matches_mujoco(robot, samples, GroundTruth(robot), 1.0)
+    belly_id = mujoco.mj_name2id(robot.mjmodel, mujoco.mjtObj.mjOBJ_GEOM, "belly")
+    assert belly_id in nearest and len(set(nearest)) > 1, nearest
 
 
 def _child_joint_counts(m: mujoco.MjModel, joint_ids: np.ndarray) -> np.ndarray:

@@ -141,10 +141,33 @@ def test_pool_saved_without_collision_geometry_loads_and_starts_at_the_nominal_h
     with pytest.warns(UserWarning, match="no collision geometry"):
         other.set_state(state)
     assert not any(b.pool.start_geometry for b in other.blocks)
+    resaved = other.get_state()
     other.reset()
     b = other.blocks[0]
     height = b.backend.qpos[:, 2].float()
     torch.testing.assert_close(height, other.spawn_height[b.rows] + 0.005)
+    # Saved again, the pool still has no geometry of its own embodiments: the fresh pool's
+    # (other embodiments') is not saved as if it were theirs.
+    assert not any(key in p["entries"] for p in resaved["pools"] for key in START_GEOMETRY_KEYS)
+    third = _pool_env(seed=6)
+    with pytest.warns(UserWarning, match="no collision geometry"):
+        third.set_state(resaved)
+    assert not any(b.pool.start_geometry for b in third.blocks)
+
+
+def test_pool_with_collision_geometry_loads_into_an_env_without_joint_noise() -> None:
+    """A pool saved with joint noise (entries with collision geometry) loads into an env without
+    noise, whose pool keeps no geometry: the entries it keeps are restored."""
+    noisy = _pool_env()
+    state = noisy.get_state()
+    plain = make_env(
+        backend="mujoco", robots=("go2", "t1"), num_envs=4, seed=3, pool_size=8, pool_refresh=3
+    )
+    plain.set_state(state)
+    for a, b in zip(noisy.blocks, plain.blocks, strict=True):
+        assert not b.pool.start_geometry and "collider_pos" not in b.pool.entries
+        for key, value in b.pool.entries.items():
+            assert torch.equal(value, a.pool.entries[key]), key
 
 
 def test_pool_refresh_goes_round_the_pool_and_resumes_where_it_was() -> None:

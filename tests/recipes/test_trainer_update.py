@@ -196,8 +196,10 @@ def test_a_zero_critic_coefficient_leaves_the_critic_alone(
 ) -> None:
     """With ``loss.critic_coef=0`` the value loss reaches no parameter: the update steps the
     actor and the identifier, leaves the critic's weights as they were, and logs a critic
-    gradient norm of 0 made on the trainer's device (beside the others, which it is stacked
-    with)."""
+    gradient norm of 0 on the trainer's device, stacked with the others. (On the CPU the norm
+    ``clip_grad_norm_`` gives a group without gradients is on the trainer's device anyway: the
+    device fault this guards against, a CPU zero stacked with CUDA norms, is the gpu-marked
+    ``test_update_without_a_critic_loss_steps_on_cuda``'s.)"""
     trainer = make_trainer("loss.critic_coef=0")
     batch, _ = _scored_rollout(trainer)
     critic = [p.detach().clone() for p in trainer.critic.parameters()]
