@@ -481,6 +481,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="warp: contact pool sizes per world to compare (0: the backend's default, 48 for "
         "these robots; benchmarks/contact_alloc.py measures what the motion needs)",
     )
+    p.add_argument(
+        "--init-joint-noise",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="start-pose joint noises to compare (rad; env option init_joint_noise: a positive "
+        "value adds the start pose's kinematics to every reset, on CUDA with a pool to every "
+        "graphed step)",
+    )
     switches = {
         "--graph-resets": "compare the pool reset eager (0) and replayed as a CUDA graph (1; env "
         "option graph_resets; CUDA with a pool only)",
@@ -511,7 +520,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows: list[Row] = []
     rollout_rows: list[tuple[str, int, float, float]] = []
     cases = [
-        (r, n, p, g, a, d, s, c, k)
+        (r, n, p, g, a, d, s, c, k, q)
         for r in args.robots
         for n in args.num_envs
         for p in args.pool_size
@@ -521,9 +530,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         for s in args.graph_step
         for c in args.compile_step
         for k in args.nconmax
+        for q in args.init_joint_noise
         if not (g and p == 0) and not (s and (p == 0 or not a))
     ]
-    for robot, n, pool, graph, auto, det, whole, comp, ncon in cases:
+    for robot, n, pool, graph, auto, det, whole, comp, ncon, noise in cases:
         env = make_env(
             backend=args.backend,
             robots=(robot,),
@@ -537,6 +547,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             deterministic_physics=bool(det),
             graph_step=bool(whole),
             compile_step=bool(comp),
+            init_joint_noise=noise,
             backend_options={"nconmax": ncon} if ncon else None,
         )
         if comp:
@@ -577,6 +588,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         label += ("+auto_reset" if auto else "") + ("+deterministic" if det else "")
         label += ("+graph_step" if whole else "") + ("+compile_step" if comp else "")
         label += f"+nconmax{ncon}" if ncon else ""
+        label += f"+noise{noise:g}" if noise else ""
         rows.append(Row(label, n, env_sps, raw_sps, resets, ratio, share, bound))
         if args.backend == "mujoco" and not args.no_rollout:
             rollout_rows.append(
@@ -584,7 +596,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             )
         print(
             f"  {robot} N={n} pool={pool} graph={graph} auto_reset={auto} deterministic={det} "
-            f"graph_step={whole} compile_step={comp}: "
+            f"graph_step={whole} compile_step={comp} init_joint_noise={noise:g}: "
             f"env {_fmt(env_sps)}/s raw {_fmt(raw_sps)}/s",
             flush=True,
         )

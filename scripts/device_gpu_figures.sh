@@ -56,6 +56,9 @@
 #   tests    the GPU tests (CPU/GPU parity, graphs, masked resets), but the triton GRU ones (its
 #            first use compiles and autotunes for longer than the item may take; $TESTS_K, if set,
 #            replaces the -k selection);
+#   startnoise issue 3: go2 and g1 at 4096 worlds (graphed step), starts at the nominal pose against
+#            0.05 rad of joint noise (env.init_joint_noise: the start pose's kinematics in every pool
+#            reset, which graph_step runs at every step): what a noisy start costs the step;
 #   backend_tests  the warp backend's contract and CPU-MuJoCo parity tests (marked warp, not gpu) on
 #            CUDA: reset torques, snapshots, divergence and masked model writes (2 worlds: MuJoCo-Warp
 #            compiles the world-count kernels for it);
@@ -125,7 +128,8 @@
 #      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' \
 #      UPDATE_TIMEOUT=330 bash scripts/device_gpu_figures.sh update
 #   4. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism savecache
-#   5. bash scripts/device_gpu_figures.sh contactpool
+#   5. bash scripts/device_gpu_figures.sh contactpool startnoise (startnoise decides whether the default
+#      init_joint_noise can become positive: see the twenty-eighth session's note)
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
@@ -161,6 +165,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     train_compile) item train_4096_compile_step 240 7 $tt env.graph_step=true env.compile_step=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
+    startnoise) item env_start_noise 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --init-joint-noise 0 0.05 ;;
     contactpool) item env_contact_pool 300 20 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --nconmax 0 16 ;;
     envfull) item env_full "${FULL_TIMEOUT:-540}" 40 $eb --robots ${FULL_ROBOTS:-go2 g1} --num-envs ${FULL_ENVS:-8192 16384} --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --compile-step 1 ;;
     backend_tests) item backend_tests "${BACKEND_TESTS_TIMEOUT:-150}" 100 python3 -P -m pytest -m warp --warp-device cuda -q -p no:logging --tb=short tests/backends/test_backend_contract.py tests/backends/test_backend_parity.py ;;
@@ -173,7 +178,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
         tar -C "$(dirname "$ind")" -czf - "$(basename "$ind")" | split -b 15M -d - "$O/inductor_cache.tgz."
         echo "savecache inductor ($ind): $(du -ch "$O"/inductor_cache.tgz.* | tail -1)" >> "$O/timeline.txt"
       fi ;;
-    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step train_compile modules amp env contactpool envfull memory growth tests backend_tests savecache)" >&2; exit 2 ;;
+    *) echo "unknown item: $it (warm gru split base eager update uprofile fast envgraph autoreset determinism graph_policy graphstep sprofile compile train_graph_step train_compile modules amp env contactpool envfull memory growth tests backend_tests startnoise savecache)" >&2; exit 2 ;;
   esac
 done
 cat "$O/timeline.txt"
