@@ -820,7 +820,7 @@ def test_env_starts_away_from_the_nominal_pose_just_above_the_floor(
     robot: str, pool_size: int
 ) -> None:
     """With joint noise, each start pose's trunk height is that pose's own (the nominal pose's
-    sank feet into the floor, up to 22 mm at 0.1 rad): the nearest collision geom is 5 mm above
+    sank feet into the floor, up to 23 mm at 0.1 rad): the nearest collision geom is 5 mm above
     the floor, as at the nominal pose, sampled afresh or drawn from a pool (float32 entries);
     the joints did move away from the nominal pose."""
     env = _make(8, robots=(robot,), init_joint_noise=0.2, pool_size=pool_size)
