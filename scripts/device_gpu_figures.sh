@@ -98,7 +98,7 @@
 # nor the twenty-fifth (17 calls, 05:00 to 07:28 UTC; env_throughput gained a host-side TorchRL-bound column), nor
 # the twenty-sixth (17 calls, 07:42 to 09:57 UTC), nor the twenty-seventh (18 calls, 10:10 to 12:37 UTC; its changes are host-side
 # checks: network input widths, the identification loss's input keys, a nonfinite_actions metric), nor the twenty-eighth
-# (from 12:52 UTC; a read of the CUDA path fixed a critic_coef=0 norm made on the CPU and a host copy in the captured
+# (21 calls, 12:52 to 14:59 UTC; a read of the CUDA path fixed a critic_coef=0 norm made on the CPU and a host copy in the captured
 # multi-process update, and made the GPU update tests' reference eager; starts with init_joint_noise now run the start
 # pose's kinematics in torch inside the pool resets and graph_step, which the GPU tests' noisy envs exercise; the new
 # `backend_tests` item runs the warp contract and parity tests on CUDA: call 5 is `tests backend_tests memory`). Since the
