@@ -35,6 +35,7 @@ from activeid.envs.legged_env import EnvCfg
 # Not ``activeid.make_env``: under pytest's default import mode the test folder ``tests/activeid``
 # (on sys.path through ``tests/conftest.py``) shadows the package's ``__init__`` as a namespace.
 from activeid.factory import make_env
+from activeid.robots.builder import FLOOR_NAME
 
 _NO_RANDOMIZATION = {"enabled": False}
 
@@ -809,7 +810,7 @@ def _floor_clearance(env: LeggedEnv) -> torch.Tensor:
     geoms = b.model.geom_ids[b.model.geom_is_collider].tolist()
     out = []
     for m, d in zip(b.backend.models, b.backend.datas, strict=True):
-        floor = int((m.geom_type == mujoco.mjtGeom.mjGEOM_PLANE).nonzero()[0][0])
+        floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_NAME)
         out.append(min(mujoco.mj_geomDistance(m, d, floor, g, 1.0, None) for g in geoms))
     return torch.tensor(out)
 

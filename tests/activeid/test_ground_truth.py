@@ -30,6 +30,7 @@ from activeid.descriptions import (
 )
 from activeid.randomization import EmbodimentSample, EmbodimentSampler, write_model_fields
 from activeid.robots import ROBOT_NAMES, get_robot
+from activeid.robots.builder import FLOOR_NAME
 from activeid.robots.model import RobotModel, load_robot_model
 
 pin = pytest.importorskip("pinocchio")
@@ -371,7 +372,7 @@ def _assert_start_height_matches_mujoco(
         d.qpos[2] = float(start[i])
         d.qpos[robot.qpos_adr] += delta[i].numpy()
         mujoco.mj_forward(m, d)
-        floor = int((m.geom_type == mujoco.mjtGeom.mjGEOM_PLANE).nonzero()[0][0])
+        floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, FLOOR_NAME)
         gaps = [mujoco.mj_geomDistance(m, d, floor, g, 1.0, None) for g in colliders]
         assert abs(min(gaps)) < 1e-9, (i, min(gaps))
         nearest.append(colliders[int(np.argmin(gaps))])
