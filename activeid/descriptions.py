@@ -166,6 +166,14 @@ def _geom_world_half_extents(
     return _grouped_half_extents(_type_groups(geom_type, size.device), size, rot)
 
 
+def _colliders(robot: "RobotModel") -> tuple[torch.Tensor, torch.Tensor]:  # noqa: F821, UP037
+    """The robot's collision geoms: their indices ``(C,)`` and MuJoCo geom types ``(C,)``, the
+    geoms that both the dimensions (:func:`describe`) and the start pose (:class:`StartHeight`)
+    are measured from."""
+    collider = torch.as_tensor(robot.geom_is_collider).nonzero()[:, 0]
+    return collider, robot.nominal["geom_type"][collider]
+
+
 def _type_groups(geom_type: torch.Tensor, device: torch.device) -> list[tuple[int, torch.Tensor]]:
     """The geoms of each type among ``geom_type`` ``(G,)``: ``(type, their indices on device)``."""
     return [
@@ -271,7 +279,7 @@ def describe(robot: "RobotModel", sample: "EmbodimentSample", truth: "TensorDict
         dim=-1,
     )
 
-    collider = torch.as_tensor(robot.geom_is_collider).nonzero()[:, 0]
+    collider, geom_type = _colliders(robot)
     gb = torch.as_tensor(robot.geom_body).index_select(0, collider)
     rot_g = body_rot.index_select(1, gb)
     g_rot = torch.einsum(
@@ -280,7 +288,6 @@ def describe(robot: "RobotModel", sample: "EmbodimentSample", truth: "TensorDict
     g_pos = body_pos.index_select(1, gb) + torch.einsum(
         "ngab,ngb->nga", rot_g, sample.geom_pos.index_select(1, collider)
     )
-    geom_type = robot.nominal["geom_type"][collider]
     g_size = sample.geom_size.index_select(1, collider)
     world_ext = _geom_world_half_extents(geom_type, g_size, g_rot)
     lo = torch.cat([(g_pos - world_ext), anchor], dim=1).amin(dim=1)
@@ -350,7 +357,7 @@ class StartHeight:
                 moved_by[b] = above
         if any(p >= j for j, p in enumerate(self.previous)):
             raise ValueError(f"{robot.name}: joints are not numbered parents first")
-        collider = torch.as_tensor(robot.geom_is_collider).nonzero()[:, 0]
+        collider, geom_type = _colliders(robot)
         num_joints = len(self.previous)
         # The trunk's geoms read the identity, stored after the joints' transforms.
         self._geom_joint = torch.tensor(
@@ -359,7 +366,6 @@ class StartHeight:
                 for b in robot.geom_body[collider.numpy()].tolist()
             ]
         )
-        geom_type = robot.nominal["geom_type"][collider]
         self.device = torch.device(device)
         self._cpu = (self._geom_joint, _type_groups(geom_type, torch.device("cpu")))
         self._on_device = (self._geom_joint.to(self.device), _type_groups(geom_type, self.device))
