@@ -5,14 +5,10 @@ Layers (one direction of dependency): robots and randomization (pure data and to
 (:mod:`activeid.modules`), and the recipes that compose them.
 """
 
-from __future__ import annotations
-
-from typing import Any
-
 __version__ = "0.1.0"
 
 
-def make_env(*args: Any, **kwargs: Any) -> Any:
+def make_env(*args: object, **kwargs: object) -> "activeid.envs.LeggedEnv":  # noqa: F821
     """Build a :class:`activeid.envs.LeggedEnv` in one line (see
     :func:`activeid.factory.make_env`)."""
     from activeid.factory import make_env as _make_env

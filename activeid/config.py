@@ -367,6 +367,10 @@ def validate(cfg: DictConfig) -> None:
         "loss.identification_coef": (cfg.loss.identification_coef >= 0, ">= 0"),
         "optim.max_grad_norm": (cfg.optim.max_grad_norm > 0, "> 0"),
         "collector.run_iterations": (cfg.collector.run_iterations >= 0, ">= 0 (0: no limit)"),
+        "eval.baseline_iterations": (
+            cfg.eval.baseline_iterations >= 0,
+            ">= 0 (0: as many as the evaluated run's)",
+        ),
     }
     for name in (
         "collector.rollout_steps",
@@ -376,6 +380,8 @@ def validate(cfg: DictConfig) -> None:
         "optim.lr",
         "reward.temperature",
         "checkpoint.every",
+        "eval.num_embodiments",
+        "eval.sine_frequency_hz",
     ):
         ranges[name] = (OmegaConf.select(cfg, name) > 0, "> 0")
     for name, (ok, bound) in ranges.items():

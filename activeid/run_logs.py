@@ -48,6 +48,10 @@ def read_scalars(run_dir: str | Path) -> dict[str, tuple[list[float], list[float
         FileNotFoundError: When ``run_dir`` has no ``scalars`` folder (no CSV-logged run).
     """
     root = Path(run_dir) / "scalars"
+    if Path(run_dir).is_file():
+        raise FileNotFoundError(
+            f"{run_dir} is a file; give the run's folder (the one that holds scalars/)"
+        )
     if not root.is_dir():
         raise FileNotFoundError(f"{run_dir} holds no logged scalars ({root} is missing)")
     out = {}

@@ -53,7 +53,7 @@ def main(argv: list[str]) -> int:
             file=sys.stderr,
         )
         return 2
-    if cfg.eval.baseline_iterations <= 0:  # give the baselines' identifiers the active run's budget
+    if cfg.eval.baseline_iterations == 0:  # give the baselines' identifiers the active run's budget
         cfg.eval.baseline_iterations = int(state["iteration"])
     budget = {
         m: int(state["iteration"]) if m == "active" else cfg.eval.baseline_iterations

@@ -17,7 +17,7 @@ a folder that holds another run: it takes the next free name (exp_name_1, exp_na
 resume=PATH continues the checkpoint's run with the checkpoint's configuration, in the folder the
 checkpoint lies in; key=value items change it (e.g. collector.total_frames=... to train longer; the
 annealed learning rate then follows the longer schedule, so it rises to that schedule's value at the
-current iteration), but for seed, env.num_envs and collector.rollout_steps, which it keeps.
+current iteration); changing seed, env.num_envs or collector.rollout_steps is refused (exit 2).
 Exit status: 0 when the run (or its collector.run_iterations share) is done, 2 for bad input, 3 when
 training diverged (non-finite network parameters: it stops without overwriting the last checkpoint),
 130 or 143 when SIGINT or SIGTERM stopped it early (its checkpoint written: resume it). Under
@@ -305,7 +305,8 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
         exact = total == cfg.collector.total_frames
         rounded = "" if exact else f" (collector.total_frames={cfg.collector.total_frames} rounded)"
         print(
-            f"{trainer.total_iterations} iterations of {per} env steps = {total}{rounded}; "
+            f"{trainer.total_iterations} iteration{'s' * (trainer.total_iterations != 1)} of "
+            f"{per} env steps = {total}{rounded}; "
             f"this run: iterations {trainer.iteration + 1} to {last}; writing to {run_dir}"
         )
     first_metrics = None

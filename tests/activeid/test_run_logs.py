@@ -27,9 +27,12 @@ def test_a_resume_from_an_older_checkpoint_replaces_the_rows_it_logs_again(
     assert table[3] == "48,30.0,"
 
 
-def test_a_folder_without_scalars_is_named_in_the_error(tmp_path: Path) -> None:
+def test_a_folder_without_scalars_or_a_file_is_named_in_the_error(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="holds no logged scalars"):
         read_scalars(tmp_path)
+    (tmp_path / "checkpoint.pt").write_bytes(b"")  # the run's checkpoint given for its folder
+    with pytest.raises(FileNotFoundError, match="is a file; give the run's folder"):
+        read_scalars(tmp_path / "checkpoint.pt")
 
 
 def test_a_row_cut_off_while_written_is_skipped_with_a_warning_naming_it(tmp_path: Path) -> None:

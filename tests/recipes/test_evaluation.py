@@ -153,8 +153,10 @@ def test_evaluate_refuses_the_training_seed_and_gives_baselines_the_active_budge
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
     small_networks: list[str],
+    capsys: pytest.CaptureFixture,
 ) -> None:
-    """Held-out embodiments need another seed than training's; with
+    """Held-out embodiments need another seed than training's, and a positive number of
+    embodiments and sine frequency, and no negative baseline budget; with
     ``eval.baseline_iterations=0`` each baseline's identifier trains as many iterations as the
     checkpoint's."""
     cfg = load_cfg(CONFIG, [*TINY, *small_networks, "seed=3"])
@@ -163,6 +165,16 @@ def test_evaluate_refuses_the_training_seed_and_gives_baselines_the_active_budge
     path = tmp_path / "checkpoint.pt"
     save_checkpoint(path, trainer.state_dict())
     assert evaluate_script.main([f"checkpoint={path}", "eval.seed=3"]) == 2
+    # Values no evaluation can take stop it before any baseline trains, in one line.
+    for item, message in [
+        ("eval.num_embodiments=0", "eval.num_embodiments=0 must be > 0"),
+        ("eval.baseline_iterations=-1", "eval.baseline_iterations=-1 must be >= 0"),
+        ("eval.sine_frequency_hz=0", "eval.sine_frequency_hz=0.0 must be > 0"),
+    ]:
+        capsys.readouterr()
+        assert evaluate_script.main([f"checkpoint={path}", "eval.seed=4", item]) == 2
+        lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and message in lines[0], lines
     budgets, train_baseline = [], evaluate_script.train_baseline
 
     def recording_budget(c, method: str, progress: str | None = None) -> ActiveIdTrainer:  # noqa: ANN001
