@@ -101,7 +101,8 @@
 # (21 calls, 12:52 to 14:59 UTC; a read of the CUDA path fixed a critic_coef=0 norm made on the CPU and a host copy in the captured
 # multi-process update, and made the GPU update tests' reference eager; starts with init_joint_noise now run the start
 # pose's kinematics in torch inside the pool resets and graph_step, which the GPU tests' noisy envs exercise; the new
-# `backend_tests` item runs the warp contract and parity tests on CUDA: call 5 is `tests backend_tests memory`). Since the
+# `backend_tests` item runs the warp contract and parity tests on CUDA: call 5 is `tests backend_tests memory`), nor the
+# twenty-ninth (20 calls, 15:12 to 17:34 UTC; host-side changes only: config checks, messages, README). Since the
 # twenty-sixth: items stream their output into $OUT (a call cut at its limit keeps what ran), failed CUDA-graph captures and compiles warn in the item files, the update item takes
 # VARIANTS as quoted words (before, only the first of several ran), benchmark rows free the previous trainer first
 # (it inflated the next row's peak), and CPU-backend resets observe zero torque (warp already did): run `tests` first.
