@@ -360,15 +360,15 @@ class StartHeight:
         collider, geom_type = _colliders(robot)
         num_joints = len(self.previous)
         # The trunk's geoms read the identity, stored after the joints' transforms.
-        self._geom_joint = torch.tensor(
+        geom_joint = torch.tensor(
             [
                 moved_by[b] if moved_by[b] >= 0 else num_joints
                 for b in robot.geom_body[collider.numpy()].tolist()
             ]
         )
         self.device = torch.device(device)
-        self._cpu = (self._geom_joint, _type_groups(geom_type, torch.device("cpu")))
-        self._on_device = (self._geom_joint.to(self.device), _type_groups(geom_type, self.device))
+        self._cpu = (geom_joint, _type_groups(geom_type, torch.device("cpu")))
+        self._on_device = (geom_joint.to(self.device), _type_groups(geom_type, self.device))
 
     def _on(self, device: torch.device) -> tuple[torch.Tensor, list[tuple[int, torch.Tensor]]]:
         """The geoms' joint indices and type groups on ``device`` (the CPU or :attr:`device`;
