@@ -148,8 +148,9 @@ class MujocoWarpBackend:
         deterministic: Ask for run-to-run bitwise repeatable stepping (mujoco_warp's
             ``opt.deterministic`` with every ``DeterminismType`` bit: contact sort, canonical
             constraint rows, order-invariant reductions); slower. mujoco_warp 4.0.0 implements
-            the reductions only (the contact sort is a stub and constraint rows keep their racy
-            order), so motion with contacts still varies between runs on CUDA.
+            the reductions only (the contact sort and the constraint-row order are stubs), so
+            on CUDA only motion without constraint rows (no contact, joint limit or joint
+            friction) repeats bit for bit.
 
     Attributes:
         num_envs: ``N``.

@@ -103,11 +103,12 @@ class EnvOptions:
             they rewrite hold the env's untransformed terminal observation.
         deterministic_physics: MuJoCo-Warp: ask for run-to-run bitwise repeatable stepping
             (mujoco_warp's ``opt.deterministic``, every ``DeterminismType`` bit; slower). On CUDA
-            the contact order and floating-point atomics vary between runs, so trajectories with
-            contacts drift apart after a few steps. mujoco_warp 4.0.0 implements the atomics
-            part only (its contact sort and canonical constraint rows are marked not
-            implemented), so for now only contact-free motion repeats bit for bit. CPU MuJoCo is
-            deterministic either way.
+            the contact order and floating-point atomics vary between runs, so trajectories
+            drift apart after a few steps. mujoco_warp 4.0.0 implements the atomics part only
+            (its contact sort and canonical constraint-row order are stubs), and each joint's
+            friction is a constraint row, so the env's robots do not repeat bit for bit even in
+            the air; only motion without constraint rows can. CPU MuJoCo is deterministic either
+            way.
         graph_step: Replay the whole step (actions to torque limits and targets, physics,
             observations, terminations, the auto-reset from the pool) as one CUDA graph
             (:class:`~activeid.envs.graph.GraphedCall`), so that the host launches one graph

@@ -355,12 +355,18 @@ def test_cuda_graph_replay_matches_eager(
 
 @pytest.mark.gpu
 def test_deterministic_stepping_repeats_bitwise(
-    make_warp_backend: Callable[..., Any], go2_standing: Any
+    make_warp_backend: Callable[..., Any], go2_mjmodel: Any, go2_standing: Any
 ) -> None:
-    """On CUDA with ``deterministic=True``, two backends given the same contact-free motion (the
-    robot 3 m above the floor for 20 control steps, random targets) reach bitwise the same
-    states. (Motion with contacts is not covered: mujoco_warp 4.0.0 does not sort contacts yet.)"""
-    runs = [make_warp_backend(N, deterministic=True) for _ in range(2)]
+    """On CUDA with ``deterministic=True``, two backends given the same motion without constraint
+    rows (the robot 3 m above the floor for 20 control steps, random targets, joint friction
+    zeroed) reach bitwise the same states.
+
+    Only such motion: mujoco_warp 4.0.0's contact sort and canonical constraint-row order are
+    stubs, and every joint friction (stiction) is a constraint row. With the robot's friction
+    kept, this motion (12 rows per step) ended with different states on an H100 (2026-12-21)."""
+    frictionless = copy.deepcopy(go2_mjmodel)
+    frictionless.dof_frictionloss[:] = 0.0
+    runs = [make_warp_backend(N, mjmodel=frictionless, deterministic=True) for _ in range(2)]
     if not runs[0].device.type == "cuda":
         pytest.skip("needs --warp-device cuda")
     gen = torch.Generator().manual_seed(0)
@@ -372,8 +378,10 @@ def test_deterministic_stepping_repeats_bitwise(
         b.reset(torch.ones(N, dtype=torch.bool, device=b.device), qpos, b.qvel.double() * 0)
         for c in ctrls:
             b.step(ctrl + c.to(b.device), SUBSTEPS)
-        assert (b.qpos[:, 2] > 1.0).all()  # still in the air: no contact was made
-    assert torch.equal(runs[0].qpos, runs[1].qpos) and torch.equal(runs[0].qvel, runs[1].qvel)
+            assert (b.nefc == 0).all()  # no contact, no limit, no friction row
+        assert (b.qpos[:, 2] > 1.0).all()
+    gap = (runs[0].qpos - runs[1].qpos).abs().max().item()
+    assert torch.equal(runs[0].qpos, runs[1].qpos) and torch.equal(runs[0].qvel, runs[1].qvel), gap
 
 
 @pytest.mark.gpu
