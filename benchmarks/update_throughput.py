@@ -50,9 +50,9 @@ from activeid.training import (
 )
 
 #: Variants name every option they rely on, so that they mean the same whatever the recipe's
-#: defaults (``backend=warp`` itself turns on the graph step with the scan GRU).
-EAGER = "update_cudagraph=false identifier.recurrent_backend=pad"
-GRAPH = "update_cudagraph=true identifier.recurrent_backend=scan"
+#: defaults (``backend=warp`` itself turns on the graph step with the scan GRU, and compile).
+EAGER = "update_cudagraph=false identifier.recurrent_backend=pad compile=false"
+GRAPH = "update_cudagraph=true identifier.recurrent_backend=scan compile=false"
 DEFAULT_VARIANTS = (
     EAGER,
     GRAPH,

@@ -10,8 +10,9 @@
 #   split    issue 6: a paper-scale iteration at 4096 envs, its time split, then a torch.profiler
 #            table of one such iteration (the table comes back even if the profile is cut short);
 #   base     issue 6: the split of a paper-scale iteration at 4096 envs, without the profile
-#            (the recipe's warp defaults: graphed update step on the scan GRU, graphed pool resets);
-#   eager    issue 6: the same with every CUDA graph off (the baseline the graphs are measured by);
+#            (the recipe's warp defaults: graphed update step on the scan GRU, compiled networks,
+#            graphed pool resets, auto_reset, the env step as CUDA graphs; ~60 s of compilation);
+#   eager    issue 6: the same with every CUDA graph and compile off (the baseline they are measured by);
 #   update   issue 6: one minibatch step of the update, variant against variant (update_throughput.py;
 #            $VARIANTS, if set, names them: VARIANTS='"" "amp=true"');
 #   uprofile issue 6: a torch.profiler table of the update's minibatch step launched eagerly (scan GRU,
@@ -43,9 +44,9 @@
 #            eager against torch.compile'd (env.compile_step: inductor fuses the small kernels;
 #            $COMPILE_ROBOTS replaces "go2 g1", $COMPILE_FLAGS the --kernel-profile flag, e.g.
 #            COMPILE_FLAGS="--repeats 3");
-#   train_graph_step issue 6: the paper-scale iteration at 4096 envs with env.graph_step=true
-#            (as base);
-#   train_compile issue 6: the same with env.compile_step=true too;
+#   train_graph_step issue 6: the paper-scale iteration at 4096 envs with env.graph_step=true and
+#            compile=false (the warp defaults before the thirtieth session, plus the graph step);
+#   train_compile issue 6: base with env.compile_step=true too;
 #   env      issue 3: env vs physics with the embodiment pool, 4096 / 8192 / 16384 worlds per robot;
 #   contactpool issue 6: go2 and g1 at 4096 worlds (graphed step), MuJoCo-Warp's contact pool at its
 #            default (48 per world) against 16 per world (benchmarks/contact_alloc.py measured at most
@@ -135,14 +136,14 @@
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
 FAST="cudagraph_policy=true"
-EAGER="update_cudagraph=false identifier.recurrent_backend=pad env.graph_resets=false"
+EAGER="update_cudagraph=false identifier.recurrent_backend=pad env.graph_resets=false compile=false env.graph_step=false"
 eb="python3 benchmarks/env_throughput.py --backend warp --device cuda --steps 40 --repeats 1 --no-rollout"
 for it in ${@:-warm gru split base eager update fast envgraph modules amp env memory tests}; do
   case "$it" in
     warm) item warm 240 8 $eb --robots go2 anymal_c g1 t1 --num-envs 64 --steps 5 --warmup 2 ;;
     gru) item gru "${GRU_TIMEOUT:-200}" 40 python3 benchmarks/gru_backends.py ${GRU_BACKENDS:+--backends $GRU_BACKENDS} ;;
     split) item train_4096 330 70 $tt --profile ;;
-    base) item train_4096_base 150 7 $tt ;;
+    base) item train_4096_base 200 7 $tt ;;
     eager) item train_4096_eager 150 7 $tt $EAGER ;;
     update)  # VARIANTS: shell words, one per variant (quoted; newlines between them are fine)
       eval "variants=(${VARIANTS:-})"
@@ -162,8 +163,8 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
     graphstep) item env_graph_step 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 0 1 ;;
     sprofile) item env_step_profile 200 150 $eb --robots go2 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 0 1 --kernel-profile ;;
     compile) item env_compile_step 300 260 $eb --robots ${COMPILE_ROBOTS:-go2 g1} --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --compile-step 0 1 ${COMPILE_FLAGS:---kernel-profile} ;;
-    train_graph_step) item train_4096_graph_step 150 7 $tt env.graph_step=true ;;
-    train_compile) item train_4096_compile_step 240 7 $tt env.graph_step=true env.compile_step=true ;;
+    train_graph_step) item train_4096_graph_step 150 7 $tt compile=false env.graph_step=true ;;
+    train_compile) item train_4096_compile_step 240 7 $tt env.compile_step=true ;;
     envgraph) item env_graph_resets 120 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 0 1 ;;
     env) item env_pool 150 20 $eb --num-envs 4096 8192 16384 --pool-size 4096 ;;
     startnoise) item env_start_noise 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --graph-step 1 --init-joint-noise 0 0.05 ;;

@@ -8,6 +8,11 @@ device: cuda
 # resets below replayed as graphs, env steps/s +18 % (go2) / +10 % (g1). A capture that fails
 # warns and runs eagerly.
 update_cudagraph: true
+# torch.compile of the networks (inside the graphed minibatch step too): H100, four robots, 4096
+# envs, with env.graph_step: update 9.32 -> 5.99 s per iteration, end to end 47,051 -> 66,186
+# steps/s, torch peak 9.2 -> 8.1 GiB; the first iteration compiles for about a minute
+# (benchmarks/results/train_throughput_h100_2026-12-21.md).
+compile: true
 env:
   num_envs: 4096
   # Resets draw from a device-resident pool of pre-sampled embodiments (no host work in the step);
@@ -19,6 +24,10 @@ env:
   # the done flags on the host and the host queues steps while the GPU runs: env steps/s +11 %
   # (go2) / +39 % (g1), rollout +3 % (H100, 4096 envs; env/train_throughput_h100_2026-12-14).
   auto_reset: true
+  # The whole env step (physics, observations, the auto-reset from the pool) replayed as CUDA
+  # graphs, two per step with several robots: end to end 44,440 -> 47,051 steps/s, env/physics
+  # 0.44 -> 0.60 (H100, four robots, 4096 envs; the same results file).
+  graph_step: true
 policy:
   num_slots: 64
   core_hidden: [512, 256, 128]

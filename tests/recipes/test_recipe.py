@@ -548,6 +548,33 @@ def test_robot_groups_step_equals_the_padded_step():
     assert any(not torch.equal(a, b) for a, b in zip(before, plain.params, strict=True))
 
 
+def test_compiled_networks_give_the_eager_minibatch_step():
+    """``compile=true`` (on in the warp overlay) compiles the networks in place: the same initial
+    weights, and a minibatch step with the eager step's losses and parameters after it."""
+    args = [*TINY, "env.num_envs=4", "logger.backend=''"]
+    eager = ActiveIdTrainer(load_cfg(CONFIG, args))
+    compiled = ActiveIdTrainer(load_cfg(CONFIG, [*args, "compile=true"]))
+    assert [n for n, _ in compiled.actor.named_parameters()] == [
+        n for n, _ in eager.actor.named_parameters()
+    ]  # checkpoints keep their keys
+    for net in (compiled.actor, compiled.critic, compiled.identifier):  # nn.Module.compile's mark
+        assert any(getattr(m, "_compiled_call_impl", None) for m in net.modules())
+    for a, b in zip(eager.params, compiled.params, strict=True):
+        assert torch.equal(a, b)
+    batch = eager.collect(8)
+    eager.reward(batch)
+    batch = eager.update_batch(batch)
+    rows = select_rows(batch, torch.tensor([0, 2]))
+    before = [p.detach().clone() for p in eager.params]
+    ref = eager.minibatch_step(rows)
+    out = compiled.minibatch_step(rows)
+    for key in ("loss_identification", "loss_objective", "loss_critic", "explained_variance"):
+        torch.testing.assert_close(out[key], ref[key], rtol=1e-5, atol=1e-6)
+    for a, b in zip(eager.params, compiled.params, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+    assert any(not torch.equal(a, b) for a, b in zip(before, eager.params, strict=True))
+
+
 def test_robot_errors_are_the_per_robot_means_of_the_field_errors():
     """The logged per-robot errors are each robot's mean of the per-sample field errors."""
     from activeid.modules.loss import physical_field_errors

@@ -30,6 +30,10 @@ SMALL = [
     "loss.num_minibatches=2",
     "logger.backend=''",
     "logger.progress_bar=false",
+    # The overlay's compile and env graph step are off: these tests compare update steps, and
+    # compiling every trainer's networks would take minutes.
+    "compile=false",
+    "env.graph_step=false",
 ]
 
 
