@@ -85,53 +85,31 @@
 # calls, install 34 s; so a start and item 0 need ~600 s. Refused starts cost 90-180 s each. A machine can be
 # taken back mid-call, and then nothing of that call comes back: keep calls short. The eighteenth session's later
 # starts (11:21 to 12:31 UTC) were all refused.
-# Queue for the next machine (most informative first). Done: the twelfth session's H200 passed the GPU tests of the
-# failed-capture recovery, the two-graph multi-robot graph_step, compile_step and robot_groups; its next call
-# (`base train_graph_step memory`) was cut when the machine was taken back, and nothing of it came back. The
-# thirteenth to seventeenth sessions got no machine (12, 13, 11, 12 and 13 refused starts). The eighteenth session's
-# H100 ran `memory` at 8192 envs, `savecache` and `base` in one call (from the precompiled cache: 95 s and 65 s), and
-# was taken back during the next (16384 envs). The nineteenth session got no machine (11 refused starts, 15:41 to
-# 16:52 UTC), nor did the twentieth (16 refused starts, 17:07 to 19:02 UTC), nor the twenty-first (12 refused
-# starts, 19:22 to 21:17 UTC), nor the twenty-second (12 refused starts, 21:33 to 23:40 UTC; it made each
-# network's gradient clip its own: three norm reductions in the captured update step instead of one), nor the
-# twenty-third (11 refused starts, 23:59 to 02:13 UTC; tests only, no change to what runs on the GPU), nor the
-# twenty-fourth (02:30 to 04:48 UTC; the warp backend now writes through write_model_fields: run `tests` first),
-# nor the twenty-fifth (17 calls, 05:00 to 07:28 UTC; env_throughput gained a host-side TorchRL-bound column), nor
-# the twenty-sixth (17 calls, 07:42 to 09:57 UTC), nor the twenty-seventh (18 calls, 10:10 to 12:37 UTC; its changes are host-side
-# checks: network input widths, the identification loss's input keys, a nonfinite_actions metric), nor the twenty-eighth
-# (21 calls, 12:52 to 14:59 UTC; a read of the CUDA path fixed a critic_coef=0 norm made on the CPU and a host copy in the captured
-# multi-process update, and made the GPU update tests' reference eager; starts with init_joint_noise now run the start
-# pose's kinematics in torch inside the pool resets and graph_step, which the GPU tests' noisy envs exercise; the new
-# `backend_tests` item runs the warp contract and parity tests on CUDA: call 5 is `tests backend_tests memory`), nor the
-# twenty-ninth (20 calls, 15:12 to 17:34 UTC; host-side changes only: config checks, messages, README). Since the
-# twenty-sixth: items stream their output into $OUT (a call cut at its limit keeps what ran), failed CUDA-graph captures and compiles warn in the item files, the update item takes
-# VARIANTS as quoted words (before, only the first of several ran), benchmark rows free the previous trainer first
-# (it inflated the next row's peak), and CPU-backend resets observe zero torque (warp already did): run `tests` first.
-# Since the twentieth session the rollout holds ~30 % less per frame (no physical
-# targets) and an env count that does not fit prints an out-of-memory row instead of ending the item; since the
-# twenty-first, the GRU state is stored once (6.2 -> 5.2 KB per frame), scoring a rollout (r_id, per-robot errors,
-# GAE's critic pass) holds no rollout-sized temporaries (the per-robot errors alone were ~10.6 KB per frame: ~21 GiB
-# at 16384 envs), and train_throughput prints torch's peak per phase: `memory` at 16384 now tells which phase sets
-# the peak. With a short budget, take item 0 first in the wheel call (the two memory targets of issue 6; `growth`
-# runs 4096 envs for 15 timed iterations, so it also gives the end-to-end rate and the peak with the new measure and
-# replaces `base` there; with ~450 s left at the start, GROWTH_ITERS=3 growth alone fits). With the precompiled
-# cache carried, `warm` is no longer needed first:
-#   0. TESTS_TIMEOUT=150 BACKEND_TESTS_TIMEOUT=110 MEMORY_ENVS=16384 MEMORY_TIMEOUT=230 \
-#      bash scripts/device_gpu_figures.sh tests backend_tests memory
-#      (~520 s: with a start's ~300 s, what ~850 s of budget allows), then GROWTH_ITERS=8 GROWTH_TIMEOUT=170 growth
-#      (growth was never measured: the earlier rows ran one timed iteration, whose growth column was 0 by construction)
-#   1. bash scripts/device_gpu_figures.sh base train_graph_step, then train_compile in the next call (together
-#      their limits, 540 s, leave no room in one call); four robots: graph_step now overlaps the robots' physics
-#      between its two graphs; base on the same machine
-#   2. COMPILE_ROBOTS=go2 COMPILE_FLAGS="--repeats 3 --steps 100" bash scripts/device_gpu_figures.sh compile
-#      (go2's 0.90 with repeats), then, in the next call, envfull (8192 and 16384 worlds; anymal_c t1 after)
-#   3. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan"
-#      "update_cudagraph=true identifier.recurrent_backend=scan loss.robot_groups=true"
-#      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' \
-#      UPDATE_TIMEOUT=330 bash scripts/device_gpu_figures.sh update
-#   4. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism savecache
-#   5. bash scripts/device_gpu_figures.sh contactpool startnoise (startnoise decides whether the default
-#      init_joint_noise can become positive: see the twenty-eighth session's note)
+# History: the twelfth session's H200 passed the GPU tests of the failed-capture recovery, the two-graph multi-robot
+# graph_step, compile_step and robot_groups, and was taken back during its next call; the eighteenth session's H100
+# ran `memory` at 8192 envs, `savecache` and `base`, and was taken back during the next. The thirteenth to
+# seventeenth and the nineteenth to twenty-ninth sessions got no machine (11 to 21 refused starts each, 90-180 s of
+# budget per refusal). The thirtieth session's first H100 start (18:13 UTC, after two refusals) ran, in five calls
+# on one machine (~1,680 s of device time): `tests backend_tests memory` (backend_tests 11 passed; gpu_tests 19
+# passed, 1 failed: test_deterministic_stepping_repeats_bitwise, since rewritten: joint friction is a constraint row
+# and mujoco_warp 4.0.0 leaves rows unsorted; memory at 16384 envs: 22.0 GiB torch peak), `growth base
+# train_graph_step` (no growth over 8 iterations; 44,440 -> 47,051 steps/s with the graph step), `update startnoise`
+# (compile=true 57.6 -> 36.3 ms per graphed minibatch; a noisy start costs the env 14 %), compile=true with the graph
+# step (66,186 steps/s: compile and env.graph_step became warp defaults) and envfull for the four robots at 8192 and
+# 16384 worlds (0.92-0.98). Results: benchmarks/results/*_2026-12-21.md.
+# Queue for the next machine (most informative first). Each session's checkout is fresh: build the wheels
+# (shared/device/wheels.sh) and the kernel cache (scripts/warp_cuda_cache.sh, ~10 min) before the first start.
+#   0. In the wheel call: TESTS_TIMEOUT=200 bash scripts/device_gpu_figures.sh tests (the rewritten determinism
+#      test; the GPU update tests now pin compile=false env.graph_step=false), then the long run of issue 6 with
+#      the rest of the budget: TRAIN_S=<what is left minus ~250 s> EVAL_S=0 bash scripts/device_train_eval.sh, then
+#      TRAIN_S=0 CHECKPOINT=/tmp/runs/gpu/checkpoint.pt EVAL_S=200 bash scripts/device_train_eval.sh on the same
+#      machine (at ~66 k steps/s a session's ~20 minutes of training reach ~70 M steps; >= 500 M needs ~2.1 h, i.e.
+#      a checkpoint kept from session to session, which a fresh checkout does not keep unless it is committed)
+#   1. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan compile=true loss.robot_groups=true"
+#      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' UPDATE_TIMEOUT=300 \
+#      bash scripts/device_gpu_figures.sh update (robot_groups gave -10 % without compile: does it add to compile?)
+#   2. FULL_ENVS=4096 FULL_ROBOTS="anymal_c t1" bash scripts/device_gpu_figures.sh envfull (issue 3's last GPU rows),
+#      then GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism contactpool
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"
