@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from activeid.checkpoint import load_run_checkpoint
+from activeid.cli import one_line_warnings
 from activeid.config import ConfigError, saved_cfg
 from activeid.evaluation import METHODS, evaluate_method, train_baseline, write_figure, write_report
 from activeid.training import ActiveIdTrainer, release_memory
@@ -89,4 +90,5 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
+    one_line_warnings()
     sys.exit(main(sys.argv[1:]))

@@ -39,6 +39,7 @@ from tqdm import tqdm
 
 from activeid import distributed
 from activeid.checkpoint import StopRequest, load_run_checkpoint, save_checkpoint
+from activeid.cli import one_line_warnings
 from activeid.config import ConfigError, changed_keys, load_cfg, saved_cfg
 from activeid.robots.builder import RobotModelError
 from activeid.training import ActiveIdTrainer, restores_rank_state
@@ -385,4 +386,5 @@ def checkpoint(trainer: ActiveIdTrainer, path: Path) -> None:
 
 
 if __name__ == "__main__":
+    one_line_warnings()
     sys.exit(main(sys.argv[1:]))

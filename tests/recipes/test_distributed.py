@@ -221,6 +221,10 @@ def test_recipe_under_torchrun_then_resume_in_one_process(tmp_path: Path) -> Non
     one = _run([str(RECIPE), *args, f"resume={ckpt}", "collector.run_iterations=1"])
     assert one.returncode == 0, one.stderr[-3000:]
     assert "resumed from" in one.stdout and "start fresh" in one.stderr
+    # The warning reads as one line of the recipe's, without Python's source-line prefix.
+    line = next(x for x in one.stderr.splitlines() if "start fresh" in x)
+    assert line.startswith("warning: checkpoint written by 2 process(es)"), line
+    assert "UserWarning" not in one.stderr and "warnings.warn" not in one.stderr
     after = torch.load(ckpt, weights_only=True)
     assert after["world_size"] == 1 and after["iteration"] == 3 and after["frames"] == 3 * 4 * 16
 
