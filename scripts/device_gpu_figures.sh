@@ -99,12 +99,15 @@
 # 16384 worlds (0.92-0.98). Results: benchmarks/results/*_2026-12-21.md.
 # Queue for the next machine (most informative first). Each session's checkout is fresh: build the wheels
 # (shared/device/wheels.sh) and the kernel cache (scripts/warp_cuda_cache.sh, ~10 min) before the first start.
-#   0. In the wheel call: TESTS_TIMEOUT=200 bash scripts/device_gpu_figures.sh tests (the rewritten determinism
-#      test; the GPU update tests now pin compile=false env.graph_step=false), then the long run of issue 6 with
-#      the rest of the budget: TRAIN_S=<what is left minus ~250 s> EVAL_S=0 bash scripts/device_train_eval.sh, then
-#      TRAIN_S=0 CHECKPOINT=/tmp/runs/gpu/checkpoint.pt EVAL_S=200 bash scripts/device_train_eval.sh on the same
-#      machine (at ~66 k steps/s a session's ~20 minutes of training reach ~70 M steps; >= 500 M needs ~2.1 h, i.e.
-#      a checkpoint kept from session to session, which a fresh checkout does not keep unless it is committed)
+#   0. The long run of issue 6 with what the budget allows (at ~66 k steps/s a session's ~15 minutes of training
+#      reach ~55-60 M steps; >= 500 M needs ~2.1 h, i.e. a checkpoint kept from session to session, which a fresh
+#      checkout does not keep unless it is committed). Call 5 (limit 600): the install, then
+#      TESTS_K="deterministic_stepping or (graph_update_steps and scan)" TESTS_TIMEOUT=150 bash scripts/device_gpu_figures.sh tests
+#      (the rewritten determinism test; the GPU update tests now pin compile=false env.graph_step=false), then
+#      TRAIN_S=380 EVAL_S=0 bash scripts/device_train_eval.sh; call 6: RESUME=/tmp/runs/gpu/checkpoint.pt
+#      TRAIN_S=540 EVAL_S=0 bash scripts/device_train_eval.sh (exact resume on the same machine; it compiles again,
+#      ~1 min); call 7: TRAIN_S=0 CHECKPOINT=/tmp/runs/gpu/checkpoint.pt EVAL_S=240 bash scripts/device_train_eval.sh.
+#      The machine goes back after 30 minutes held: the three calls fit in ~25.
 #   1. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan compile=true loss.robot_groups=true"
 #      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' UPDATE_TIMEOUT=300 \
 #      bash scripts/device_gpu_figures.sh update (robot_groups gave -10 % without compile: does it add to compile?)
