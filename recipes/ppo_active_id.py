@@ -48,6 +48,16 @@ CONFIG = Path(__file__).resolve().parent / "configs" / "ppo_active_id.yaml"
 SUMMARY = ("reward_id", "mse_joint", "mse_general", "steps_per_s")
 
 
+def _drop_empty_media_folders(logger: object) -> None:
+    """TorchRL's ``CSVLogger`` makes ``texts/`` and ``videos/`` in the run folder up front; the
+    recipe logs neither, so empty ones are removed (the logger makes them again if it writes)."""
+    log_dir = getattr(getattr(logger, "experiment", None), "log_dir", None)
+    for name in ("texts", "videos"):
+        folder = Path(log_dir, name) if log_dir else None
+        if folder is not None and folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()
+
+
 def main(argv: list[str]) -> int:
     if {"-h", "--help", "help"} & set(argv):
         print(__doc__.strip())
@@ -299,6 +309,7 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
             logger_name=str(cfg.logger.log_dir),
             experiment_name=cfg.logger.exp_name,
         )
+        _drop_empty_media_folders(logger)
 
     if main_rank:
         per = trainer.frames_per_iteration

@@ -69,6 +69,8 @@ def test_recipe_smoke_train_resume_evaluate(tmp_path: Path) -> None:
     assert "resumed from" in second.stdout
     assert load_checkpoint(ckpt)["iteration"] == 2
     assert any((tmp_path / "smoke" / "scalars").glob("mse_joint*.csv"))
+    # TorchRL's CSVLogger makes texts/ and videos/; the recipe logs neither and drops them.
+    assert not any((tmp_path / "smoke" / name).exists() for name in ("texts", "videos"))
     out = tmp_path / "eval"
     ev = _run(
         EVALUATE,
