@@ -321,6 +321,11 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
             f"{per} env steps = {total}{rounded}; "
             f"this run: iterations {trainer.iteration + 1} to {last}; writing to {run_dir}"
         )
+        if cfg.compile:
+            print(
+                "note: compile=true (the warp default): the first iteration compiles the networks "
+                "(about a minute on an H100; compile=false skips it)"
+            )
     first_metrics = None
     # The iteration the checkpoint file holds (None: this run has written none yet).
     resumed_here = cfg.resume and Path(cfg.resume).resolve() == ckpt_path.resolve()
