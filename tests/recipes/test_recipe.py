@@ -150,9 +150,12 @@ def test_load_cfg_merges_backend_overlay_and_cli() -> None:
         and cfg.loss.num_minibatches == 16
         and cfg.env.pool_size == 4096
         and cfg.env.auto_reset
+        and cfg.env.graph_step
+        and cfg.compile
     )
     assert cfg.loss.clip_epsilon == 0.2 and cfg.device == "cpu"
-    assert load_cfg(CONFIG, []).backend == "mujoco"
+    cpu = load_cfg(CONFIG, [])
+    assert cpu.backend == "mujoco" and not cpu.compile and not cpu.env.graph_step
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match="CUDA is not available"):
             load_cfg(CONFIG, ["backend=warp"])  # the overlay asks for cuda
