@@ -108,9 +108,10 @@
 #      TRAIN_S=540 EVAL_S=0 bash scripts/device_train_eval.sh (exact resume on the same machine; it compiles again,
 #      ~1 min); call 7: TRAIN_S=0 CHECKPOINT=/tmp/runs/gpu/checkpoint.pt EVAL_S=240 bash scripts/device_train_eval.sh.
 #      The machine goes back after 30 minutes held: the three calls fit in ~25.
-#   1. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan compile=true loss.robot_groups=true"
-#      "update_cudagraph=true identifier.recurrent_backend=scan compile=true"' UPDATE_TIMEOUT=300 \
-#      bash scripts/device_gpu_figures.sh update (robot_groups gave -10 % without compile: does it add to compile?)
+#   1. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan compile=true"
+#      "update_cudagraph=true identifier.recurrent_backend=scan compile=true loss.robot_groups=true"
+#      "update_cudagraph=true identifier.recurrent_backend=scan compile=true amp=true"' UPDATE_TIMEOUT=400 \
+#      bash scripts/device_gpu_figures.sh update (robot_groups gave -10 % and amp +5 % without compile: with it?)
 #   2. FULL_ENVS=4096 FULL_ROBOTS="anymal_c t1" bash scripts/device_gpu_figures.sh envfull (issue 3's last GPU rows),
 #      then GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism contactpool
 . scripts/device_prelude.sh
