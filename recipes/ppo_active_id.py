@@ -324,7 +324,7 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
         if cfg.compile:
             print(
                 "note: compile=true (the warp default): the first iteration compiles the networks "
-                "(about a minute on an H100; compile=false skips it)"
+                "(~1.5 min on an H100; compile=false skips it)"
             )
     first_metrics = None
     # The iteration the checkpoint file holds (None: this run has written none yet).

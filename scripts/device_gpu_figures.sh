@@ -11,12 +11,12 @@
 #            table of one such iteration (the table comes back even if the profile is cut short);
 #   base     issue 6: the split of a paper-scale iteration at 4096 envs, without the profile
 #            (the recipe's warp defaults: graphed update step on the scan GRU, compiled networks,
-#            graphed pool resets, auto_reset, the env step as CUDA graphs; ~60 s of compilation);
+#            graphed pool resets, auto_reset, the env step as CUDA graphs; ~90 s of compilation);
 #   eager    issue 6: the same with every CUDA graph and compile off (the baseline they are measured by);
 #   update   issue 6: one minibatch step of the update, variant against variant (update_throughput.py;
 #            $VARIANTS, if set, names them: VARIANTS='"" "amp=true"');
 #   uprofile issue 6: a torch.profiler table of the update's minibatch step launched eagerly (scan GRU,
-#            the same kernels as the graph step), sorted by device time: where its GPU time goes;
+#            compile=false: the same kernels as the graph step without compile), sorted by device time;
 #   fast     issue 6: the iteration with the recipe's warp defaults plus the CUDA-graph rollout
 #            policy, at $FAST_ENVS envs (default 4096 8192 16384; minibatches of 256 envs), with
 #            the split and peak memory;
@@ -24,9 +24,10 @@
 #            $EXTRA, if set, adds recipe options, e.g. EXTRA=env.auto_reset=true; $MEMORY_ENVS
 #            replaces the env counts);
 #   growth   issue 6: 15 timed iterations at 4096 envs, the memory held after each (no growth over
-#            a long run; $GROWTH_ITERS and $GROWTH_TIMEOUT replace 15 and its 260 s);
+#            a long run; $GROWTH_ITERS and $GROWTH_TIMEOUT replace 15 and its 330 s);
 #   modules  issue 4: the modules with and without torch.compile;
-#   amp      issue 6: the iteration with bf16 autocast, then also with the rollout policy as a CUDA graph;
+#   amp      issue 6: the iteration with bf16 autocast, then also with the rollout policy as a CUDA graph
+#            (both with compile=false);
 #   envgraph issue 3: go2 and g1 at 4096 worlds, pool resets eager against CUDA-graph replays;
 #   autoreset issue 3: go2 and g1 at 4096 worlds (graphed pool resets), TorchRL's resets against
 #            the env resetting itself (env.auto_reset: no host read of the done flags);
@@ -94,24 +95,25 @@
 # passed, 1 failed: test_deterministic_stepping_repeats_bitwise, since rewritten: joint friction is a constraint row
 # and mujoco_warp 4.0.0 leaves rows unsorted; memory at 16384 envs: 22.0 GiB torch peak), `growth base
 # train_graph_step` (no growth over 8 iterations; 44,440 -> 47,051 steps/s with the graph step), `update startnoise`
-# (compile=true 57.6 -> 36.3 ms per graphed minibatch; a noisy start costs the env 14 %), compile=true with the graph
+# (compile=true 57.6 -> 36.3 ms per graphed minibatch; a noisy start costs the env 13-14 %), compile=true with the graph
 # step (66,186 steps/s: compile and env.graph_step became warp defaults) and envfull for the four robots at 8192 and
 # 16384 worlds (0.92-0.98). Results: benchmarks/results/*_2026-12-21.md.
 # Queue for the next machine (most informative first). Each session's checkout is fresh: build the wheels
 # (shared/device/wheels.sh) and the kernel cache (scripts/warp_cuda_cache.sh, ~10 min) before the first start.
-#   0. The long run of issue 6 with what the budget allows (at ~66 k steps/s a session's ~15 minutes of training
-#      reach ~55-60 M steps; >= 500 M needs ~2.1 h, i.e. a checkpoint kept from session to session, which a fresh
-#      checkout does not keep unless it is committed). Call 5 (limit 600): the install, then
-#      TESTS_K="deterministic_stepping or (graph_update_steps and scan)" TESTS_TIMEOUT=150 bash scripts/device_gpu_figures.sh tests
+#   0. The long run of issue 6 with what the budget allows (at ~66 k steps/s, two training calls of ~14 minutes
+#      together, less ~1.5 min of compilation in each, reach ~45-50 M steps; >= 500 M needs ~2.1 h, i.e. a
+#      checkpoint kept from session to session, which a fresh checkout does not keep unless it is committed).
+#      Call 5 (limit 600): the install, then
+#      TESTS_K="deterministic_stepping or (graph_update_steps and scan)" TESTS_TIMEOUT=120 bash scripts/device_gpu_figures.sh tests
 #      (the rewritten determinism test; the GPU update tests now pin compile=false env.graph_step=false), then
-#      TRAIN_S=380 EVAL_S=0 bash scripts/device_train_eval.sh; call 6: RESUME=/tmp/runs/gpu/checkpoint.pt
-#      TRAIN_S=540 EVAL_S=0 bash scripts/device_train_eval.sh (exact resume on the same machine; it compiles again,
-#      ~1 min); call 7: TRAIN_S=0 CHECKPOINT=/tmp/runs/gpu/checkpoint.pt EVAL_S=240 bash scripts/device_train_eval.sh.
+#      TRAIN_S=360 EVAL_S=0 bash scripts/device_train_eval.sh; call 6: RESUME=/tmp/runs/gpu/checkpoint.pt
+#      TRAIN_S=500 EVAL_S=0 bash scripts/device_train_eval.sh (exact resume on the same machine; it compiles again);
+#      call 7: TRAIN_S=0 CHECKPOINT=/tmp/runs/gpu/checkpoint.pt EVAL_S=240 bash scripts/device_train_eval.sh.
 #      The machine goes back after 30 minutes held: the three calls fit in ~25.
 #   1. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan compile=true"
 #      "update_cudagraph=true identifier.recurrent_backend=scan compile=true loss.robot_groups=true"
 #      "update_cudagraph=true identifier.recurrent_backend=scan compile=true amp=true"' UPDATE_TIMEOUT=400 \
-#      bash scripts/device_gpu_figures.sh update (robot_groups gave -10 % and amp +5 % without compile: with it?)
+#      bash scripts/device_gpu_figures.sh update (without compile robot_groups was 10 % faster and amp 5 % slower: with it?)
 #   2. FULL_ENVS=4096 FULL_ROBOTS="anymal_c t1" bash scripts/device_gpu_figures.sh envfull (issue 3's last GPU rows),
 #      then GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism contactpool
 . scripts/device_prelude.sh
@@ -133,12 +135,12 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
         ${variants[@]+--variants "${variants[@]}"} ;;
     fast) item train_fast "${FAST_TIMEOUT:-450}" 30 $tt --num-envs ${FAST_ENVS:-4096 8192 16384} --minibatch-envs 256 $FAST ;;
     memory) item train_8192_16384 "${MEMORY_TIMEOUT:-400}" 24 $tt --num-envs ${MEMORY_ENVS:-8192 16384} --minibatch-envs 256 ${EXTRA:-} ;;
-    uprofile) item update_profile "${UPROFILE_TIMEOUT:-200}" 45 python3 benchmarks/update_throughput.py --variants "update_cudagraph=false identifier.recurrent_backend=scan" --steps 4 --warmup 3 --profile ;;
-    growth) item train_growth "${GROWTH_TIMEOUT:-260}" 30 python3 benchmarks/train_throughput.py --num-envs 4096 --iterations "${GROWTH_ITERS:-15}" ;;
+    uprofile) item update_profile "${UPROFILE_TIMEOUT:-200}" 45 python3 benchmarks/update_throughput.py --variants "update_cudagraph=false identifier.recurrent_backend=scan compile=false" --steps 4 --warmup 3 --profile ;;
+    growth) item train_growth "${GROWTH_TIMEOUT:-330}" 30 python3 benchmarks/train_throughput.py --num-envs 4096 --iterations "${GROWTH_ITERS:-15}" ;;
     modules) item modules_compile 70 14 python3 benchmarks/modules_throughput.py --device cuda --num-envs 4096 --iters 5 --compile ;;
     amp)
-      item train_4096_amp 70 7 $tt amp=true
-      item train_4096_amp_graph 70 7 $tt amp=true cudagraph_policy=true ;;
+      item train_4096_amp 70 7 $tt amp=true compile=false
+      item train_4096_amp_graph 70 7 $tt amp=true compile=false cudagraph_policy=true ;;
     autoreset) item env_auto_reset 200 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 0 1 ;;
     determinism) item env_deterministic 240 14 $eb --robots go2 g1 --num-envs 4096 --pool-size 4096 --graph-resets 1 --auto-reset 1 --deterministic-physics 0 1 ;;
     graph_policy) item train_4096_graph_policy 150 7 $tt $FAST ;;

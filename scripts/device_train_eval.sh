@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU call (issue 5, and issue 6's long run when chained): train backend=warp (all four robots,
 # paper settings) for TRAIN_S seconds (default 300), then evaluate the checkpoint (active vs the
-# passive baselines, each identifier trained BASELINE_ITERS iterations, default 2, with compile off: ~60 s of
+# passive baselines, each identifier trained BASELINE_ITERS iterations, default 2, with compile off: ~1.5 min of
 # compilation per network set would not pay back in two iterations) within EVAL_S seconds (default 180; 0: no
 # evaluation). RESUME=path resumes from a portable checkpoint brought in by carry;
 # TRAIN_S=0 CHECKPOINT=path evaluates such a checkpoint without training (a long run's last call).

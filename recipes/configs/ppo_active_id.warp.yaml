@@ -10,7 +10,7 @@ device: cuda
 update_cudagraph: true
 # torch.compile of the networks (inside the graphed minibatch step too): H100, four robots, 4096
 # envs, with env.graph_step: update 9.32 -> 5.99 s per iteration, end to end 47,051 -> 66,186
-# steps/s, torch peak 9.2 -> 8.1 GiB; the first iteration compiles for about a minute
+# steps/s, torch peak 9.2 -> 8.1 GiB; the first iteration compiles for ~1.5 min
 # (benchmarks/results/train_throughput_h100_2026-12-21.md).
 compile: true
 env:

@@ -380,8 +380,9 @@ def test_deterministic_stepping_repeats_bitwise(
             b.step(ctrl + c.to(b.device), SUBSTEPS)
             assert (b.nefc == 0).all()  # no contact, no limit, no friction row
         assert (b.qpos[:, 2] > 1.0).all()
-    gap = (runs[0].qpos - runs[1].qpos).abs().max().item()
-    assert torch.equal(runs[0].qpos, runs[1].qpos) and torch.equal(runs[0].qvel, runs[1].qvel), gap
+    one, two = runs
+    gaps = [(one.qpos - two.qpos).abs().max().item(), (one.qvel - two.qvel).abs().max().item()]
+    assert torch.equal(one.qpos, two.qpos) and torch.equal(one.qvel, two.qvel), gaps
 
 
 @pytest.mark.gpu

@@ -573,10 +573,11 @@ def test_compiled_networks_give_the_eager_minibatch_step():
     before = [p.detach().clone() for p in eager.params]
     ref = eager.minibatch_step(rows)
     out = compiled.minibatch_step(rows)
+    # Fused kernels sum in another order: float32 rounding apart, far below one Adam step (lr 4e-4).
     for key in ("loss_identification", "loss_objective", "loss_critic", "explained_variance"):
-        torch.testing.assert_close(out[key], ref[key], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(out[key], ref[key], rtol=1e-4, atol=1e-5)
     for a, b in zip(eager.params, compiled.params, strict=True):
-        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
     assert any(not torch.equal(a, b) for a, b in zip(before, eager.params, strict=True))
 
 
