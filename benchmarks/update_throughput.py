@@ -50,25 +50,23 @@ from activeid.training import (
 )
 
 #: Variants name every option they rely on, so that they mean the same whatever the recipe's
-#: defaults (``backend=warp`` itself turns on the graphed update step with the scan GRU, and
-#: ``compile``); the trainers are built with ``compile=false`` unless a variant says otherwise.
-_EAGER = "update_cudagraph=false identifier.recurrent_backend=pad"
-_GRAPH = "update_cudagraph=true identifier.recurrent_backend=scan"
-EAGER = f"{_EAGER} compile=false"
-GRAPH = f"{_GRAPH} compile=false"
+#: defaults (``backend=warp`` itself turns on the graphed update step with the scan GRU); every
+#: trainer here is built with ``compile=false`` (see ``main``) unless a variant turns it on.
+EAGER = "update_cudagraph=false identifier.recurrent_backend=pad"
+GRAPH = "update_cudagraph=true identifier.recurrent_backend=scan"
 DEFAULT_VARIANTS = (
     EAGER,
     GRAPH,
     f"{GRAPH} loss.robot_groups=true",
     f"{EAGER} loss.robot_groups=true",
-    f"{_GRAPH} compile=true",
-    f"{_EAGER} compile=true",
+    f"{GRAPH} compile=true",
+    f"{EAGER} compile=true",
     f"{GRAPH} amp=true",
-    "update_cudagraph=false identifier.recurrent_backend=scan compile=false",
+    "update_cudagraph=false identifier.recurrent_backend=scan",
     # The triton GRU compiles and autotunes its kernels on first use; on the H100 its first runs
     # had not finished warming up after ~120-200 s (see results/update_throughput_h100_*): last.
-    "update_cudagraph=false identifier.recurrent_backend=triton compile=false",
-    "update_cudagraph=true identifier.recurrent_backend=triton compile=false",
+    "update_cudagraph=false identifier.recurrent_backend=triton",
+    "update_cudagraph=true identifier.recurrent_backend=triton",
 )
 
 
@@ -211,7 +209,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"env.num_envs={args.num_envs}",
         "logger.backend=''",
         "logger.progress_bar=false",
-        "compile=false",  # the trainer that collects the batch; a variant may turn it on
+        "compile=false",  # every trainer here, the collecting one too; a variant may turn it on
         *([f"collector.rollout_steps={args.rollout_steps}"] if args.rollout_steps else []),
         *args.overrides,
     ]

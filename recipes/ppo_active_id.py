@@ -52,9 +52,11 @@ def _drop_empty_media_folders(logger: object) -> None:
     """TorchRL's ``CSVLogger`` makes ``texts/`` and ``videos/`` in the run folder up front; the
     recipe logs neither, so empty ones are removed (the logger makes them again if it writes)."""
     log_dir = getattr(getattr(logger, "experiment", None), "log_dir", None)
+    if log_dir is None:  # another logger backend
+        return
     for name in ("texts", "videos"):
-        folder = Path(log_dir, name) if log_dir else None
-        if folder is not None and folder.is_dir() and not any(folder.iterdir()):
+        folder = Path(log_dir, name)
+        if folder.is_dir() and not any(folder.iterdir()):
             folder.rmdir()
 
 

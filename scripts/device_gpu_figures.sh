@@ -16,7 +16,7 @@
 #   update   issue 6: one minibatch step of the update, variant against variant (update_throughput.py;
 #            $VARIANTS, if set, names them: VARIANTS='"" "amp=true"');
 #   uprofile issue 6: a torch.profiler table of the update's minibatch step launched eagerly (scan GRU,
-#            compile=false: the same kernels as the graph step without compile), sorted by device time;
+#            compile off, as every update_throughput trainer: the graph step's kernels), sorted by device time;
 #   fast     issue 6: the iteration with the recipe's warp defaults plus the CUDA-graph rollout
 #            policy, at $FAST_ENVS envs (default 4096 8192 16384; minibatches of 256 envs), with
 #            the split and peak memory;
@@ -135,7 +135,7 @@ for it in ${@:-warm gru split base eager update fast envgraph modules amp env me
         ${variants[@]+--variants "${variants[@]}"} ;;
     fast) item train_fast "${FAST_TIMEOUT:-450}" 30 $tt --num-envs ${FAST_ENVS:-4096 8192 16384} --minibatch-envs 256 $FAST ;;
     memory) item train_8192_16384 "${MEMORY_TIMEOUT:-400}" 24 $tt --num-envs ${MEMORY_ENVS:-8192 16384} --minibatch-envs 256 ${EXTRA:-} ;;
-    uprofile) item update_profile "${UPROFILE_TIMEOUT:-200}" 45 python3 benchmarks/update_throughput.py --variants "update_cudagraph=false identifier.recurrent_backend=scan compile=false" --steps 4 --warmup 3 --profile ;;
+    uprofile) item update_profile "${UPROFILE_TIMEOUT:-200}" 45 python3 benchmarks/update_throughput.py --variants "update_cudagraph=false identifier.recurrent_backend=scan" --steps 4 --warmup 3 --profile ;;
     growth) item train_growth "${GROWTH_TIMEOUT:-330}" 30 python3 benchmarks/train_throughput.py --num-envs 4096 --iterations "${GROWTH_ITERS:-15}" ;;
     modules) item modules_compile 70 14 python3 benchmarks/modules_throughput.py --device cuda --num-envs 4096 --iters 5 --compile ;;
     amp)
