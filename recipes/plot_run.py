@@ -13,6 +13,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from activeid.cli import one_line_warnings
 from activeid.run_logs import first_nonfinite, plot_run, read_scalars, write_table
 
 
@@ -41,4 +42,5 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
+    one_line_warnings()
     sys.exit(main(sys.argv[1:]))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -43,6 +45,15 @@ def test_a_row_cut_off_while_written_is_skipped_with_a_warning_naming_it(tmp_pat
     with pytest.warns(UserWarning, match=r"reward_id.csv:3: skipped the unreadable row"):
         read = read_scalars(tmp_path)
     assert read["reward_id"] == ([32, 64], [0.5, 0.6])
+    # plot_run.py shows it as one line, like the training and evaluation recipes.
+    script = Path(__file__).resolve().parents[2] / "recipes" / "plot_run.py"
+    res = subprocess.run(
+        [sys.executable, str(script), str(tmp_path)], capture_output=True, text=True, timeout=120
+    )
+    assert res.returncode == 0, res.stderr
+    lines = res.stderr.splitlines()
+    assert any(ln.startswith("warning: ") and "reward_id.csv:3" in ln for ln in lines), lines
+    assert "UserWarning" not in res.stderr
 
 
 def test_a_diverged_run_is_marked_where_its_metrics_turned_non_finite(tmp_path: Path) -> None:
