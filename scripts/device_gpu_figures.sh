@@ -98,24 +98,23 @@
 # (compile=true 57.6 -> 36.3 ms per graphed minibatch; a noisy start costs the env 13-14 %), compile=true with the graph
 # step (66,186 steps/s: compile and env.graph_step became warp defaults) and envfull for the four robots at 8192 and
 # 16384 worlds (0.92-0.98). Results: benchmarks/results/*_2026-12-21.md.
-# Queue for the next machine (most informative first). Each session's checkout is fresh: build the wheels
-# (shared/device/wheels.sh) and the kernel cache (scripts/warp_cuda_cache.sh, ~10 min) before the first start.
-#   0. The long run of issue 6 with what the budget allows (at ~66 k steps/s, two training calls of ~14 minutes
-#      together, less ~1.5 min of compilation in each, reach ~45-50 M steps; >= 500 M needs ~2.1 h, i.e. a
-#      checkpoint kept from session to session, which a fresh checkout does not keep unless it is committed).
-#      Call 5 (limit 600): the install, then
-#      TESTS_K="deterministic_stepping or (graph_update_steps and scan)" TESTS_TIMEOUT=120 bash scripts/device_gpu_figures.sh tests
-#      (the rewritten determinism test; the GPU update tests now pin compile=false env.graph_step=false), then
-#      TRAIN_S=360 EVAL_S=0 bash scripts/device_train_eval.sh; call 6: RESUME=/tmp/runs/gpu/checkpoint.pt
-#      TRAIN_S=500 EVAL_S=0 bash scripts/device_train_eval.sh (exact resume on the same machine; it compiles again);
-#      call 7: TRAIN_S=0 CHECKPOINT=/tmp/runs/gpu/checkpoint.pt EVAL_S=240 bash scripts/device_train_eval.sh.
-#      The machine goes back after 30 minutes held: the three calls fit in ~25.
-#   1. VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan compile=true"
+# Queue for the next machine (most informative first). A fresh checkout has no wheels and no kernel cache: build
+# them (shared/device/wheels.sh; scripts/warp_cuda_cache.sh, ~10 min) before the first start.
+#   0. MEMORY_ENVS=8192 MEMORY_TIMEOUT=200 bash scripts/device_gpu_figures.sh memory (issue 6's 8192 row with the
+#      per-iteration peak measure; the 41.2 GiB of the eighteenth session measured the whole run with a rollout clone),
+#      then VARIANTS='"update_cudagraph=true identifier.recurrent_backend=scan compile=true"
 #      "update_cudagraph=true identifier.recurrent_backend=scan compile=true loss.robot_groups=true"
-#      "update_cudagraph=true identifier.recurrent_backend=scan compile=true amp=true"' UPDATE_TIMEOUT=400 \
+#      "update_cudagraph=true identifier.recurrent_backend=scan compile=true amp=true"' UPDATE_TIMEOUT=360 \
 #      bash scripts/device_gpu_figures.sh update (without compile robot_groups was 10 % faster and amp 5 % slower: with it?)
-#   2. FULL_ENVS=4096 FULL_ROBOTS="anymal_c t1" bash scripts/device_gpu_figures.sh envfull (issue 3's last GPU rows),
-#      then GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism contactpool
+#   1. The long run further: the thirty-first session's portable checkpoint (iteration 106, 55.6 M steps, ~14 MiB) was
+#      kept outside git in .long_run/ (git-ignored; only a checkout that survives between sessions has it). Carry
+#      .long_run with the calls: RESUME=.long_run/weights_it106_55.6M.pt TRAIN_S=540 EVAL_S=0 bash scripts/device_train_eval.sh,
+#      bring weights.pt back into .long_run/ after each call (~30 M steps per 9-minute call).
+#   2. An evaluation at equal identifier budget, one baseline per call (a baseline's identifier-only iteration is not
+#      timed yet; 106 of them are estimated at 7-15 min): TRAIN_S=0 CHECKPOINT=.long_run/weights_it106_55.6M.pt
+#      BASELINE_ITERS=0 EVAL_EXTRA=methods=active,random EVAL_S=560 bash scripts/device_train_eval.sh
+#      (BASELINE_ITERS=53 if the call's log shows that 106 do not fit).
+#   3. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism contactpool
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
 tt="python3 benchmarks/train_throughput.py --num-envs 4096 --iterations 1"

@@ -28,7 +28,8 @@ ulimit -c 0  # a command stopped with SIGABRT writes no core file
 # Python dumps every thread's stack on SIGABRT: `item` stops a command that runs past its limit
 # with SIGABRT, so a cut-short log ends with where it was (compiling, autotuning, waiting...).
 export PYTHONFAULTHANDLER=1
-quiet() { grep --line-buffered -v "^Module \|^Warp \|^   \|\[tensordict\]\[INFO\]" ; }
+# torch 2.11 (the device image's) also prints its scan partitioner's DEBUG graphs ("V1221 ... partitioner.py:...]").
+quiet() { grep --line-buffered -v "^Module \|^Warp \|^   \|\[tensordict\]\[INFO\]\|^V[0-9]\{4\} .*_higher_order_ops/partitioner.py" ; }
 # item NAME LIMIT_S LINES CMD...: run CMD for at most LIMIT_S seconds (SIGABRT, then SIGKILL 20 s
 # later), its output, quiet, streamed into $O/NAME.txt (so that a call cut short keeps what the item
 # printed) and cut to its last LINES lines when it ends; append "NAME rc=.. seconds=..

@@ -5,6 +5,7 @@
 # compilation per network set would not pay back in two iterations) within EVAL_S seconds (default 180; 0: no
 # evaluation). RESUME=path resumes from a portable checkpoint brought in by carry;
 # TRAIN_S=0 CHECKPOINT=path evaluates such a checkpoint without training (a long run's last call).
+# EVAL_EXTRA adds evaluate.py arguments (e.g. EVAL_EXTRA=methods=active,random; BASELINE_ITERS=0: the run's budget).
 # What comes back (at most 8 files): train_run.txt, weights.pt (~14 MiB with the paper's networks; the per-file
 # limit is 16 MiB), scalars.tgz (the logged curves), eval.txt and eval_files.tgz (table, CSVs, figure).
 #   bash scripts/device_train_eval.sh            # after the wheel calls
@@ -25,6 +26,6 @@ if [ "$EVAL_S" = 0 ]; then  # train only (timeout 0 would mean no limit): evalua
 fi
 rm -rf /tmp/eval  # a warm machine's earlier outputs must not come back as this call's
 timeout -k 30 -s TERM "$EVAL_S" python3 recipes/evaluate.py checkpoint="${CHECKPOINT:-/tmp/runs/gpu/checkpoint.pt}" out=/tmp/eval \
-  eval.num_embodiments=16 eval.baseline_iterations=${BASELINE_ITERS:-2} compile=false 2>&1 | quiet > "$O/eval.txt"
+  eval.num_embodiments=16 eval.baseline_iterations=${BASELINE_ITERS:-2} compile=false ${EVAL_EXTRA:-} 2>&1 | quiet > "$O/eval.txt"
 [ -d /tmp/eval ] && tar -C /tmp -czf "$O/eval_files.tgz" eval
 tail -n 30 $(ls "$O/train_run.txt" 2>/dev/null) "$O/eval.txt"
