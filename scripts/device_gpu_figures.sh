@@ -98,6 +98,12 @@
 # (compile=true 57.6 -> 36.3 ms per graphed minibatch; a noisy start costs the env 13-14 %), compile=true with the graph
 # step (66,186 steps/s: compile and env.graph_step became warp defaults) and envfull for the four robots at 8192 and
 # 16384 worlds (0.92-0.98). Results: benchmarks/results/*_2026-12-21.md.
+# The thirty-first session's first start (19:54 UTC, an H100, no refusal; its checkout kept the wheels and the kernel
+# cache) ran, after the wheel calls, three calls on one machine (~1,290 s held): the rewritten determinism test and
+# the scan-GRU graphed update tests (2 passed on CUDA, 30 s) and 106 training iterations (call 5), an exact resume
+# (call 6; 55.6 M steps in all, 69.8 k steps/s steady), the evaluation and envfull at 4096 worlds (call 7: anymal_c
+# 0.91, t1 0.93); benchmarks/results/train_long_run_h100_2026-12-21.md. The machine was taken back during the next
+# call (the update variants of item 0 below), with 252 s of budget left.
 # Queue for the next machine (most informative first). A fresh checkout has no wheels and no kernel cache: build
 # them (shared/device/wheels.sh; scripts/warp_cuda_cache.sh, ~10 min) before the first start.
 #   0. MEMORY_ENVS=8192 MEMORY_TIMEOUT=200 bash scripts/device_gpu_figures.sh memory (issue 6's 8192 row with the
@@ -108,12 +114,16 @@
 #      bash scripts/device_gpu_figures.sh update (without compile robot_groups was 10 % faster and amp 5 % slower: with it?)
 #   1. The long run further: the thirty-first session's portable checkpoint (iteration 106, 55.6 M steps, ~14 MiB) was
 #      kept outside git in .long_run/ (git-ignored; only a checkout that survives between sessions has it). Carry
-#      .long_run with the calls: RESUME=.long_run/weights_it106_55.6M.pt TRAIN_S=540 EVAL_S=0 bash scripts/device_train_eval.sh,
-#      bring weights.pt back into .long_run/ after each call (~30 M steps per 9-minute call).
+#      .long_run and resume it from where the script looks for the run (resumed from any other path, the recipe
+#      writes beside that file instead, and nothing comes back):
+#      mkdir -p /tmp/runs/gpu && cp .long_run/weights_it106_55.6M.pt /tmp/runs/gpu/weights.pt &&
+#      RESUME=/tmp/runs/gpu/weights.pt TRAIN_S=520 EVAL_S=0 bash scripts/device_train_eval.sh (later calls on the same
+#      machine: RESUME=/tmp/runs/gpu/checkpoint.pt); keep the last call's weights.pt in .long_run/ under a new name
+#      (~30 M steps per 9-minute call).
 #   2. An evaluation at equal identifier budget, one baseline per call (a baseline's identifier-only iteration is not
 #      timed yet; 106 of them are estimated at 7-15 min): TRAIN_S=0 CHECKPOINT=.long_run/weights_it106_55.6M.pt
-#      BASELINE_ITERS=0 EVAL_EXTRA=methods=active,random EVAL_S=560 bash scripts/device_train_eval.sh
-#      (BASELINE_ITERS=53 if the call's log shows that 106 do not fit).
+#      BASELINE_ITERS=0 EVAL_EXTRA=methods=active,random EVAL_S=520 bash scripts/device_train_eval.sh
+#      (BASELINE_ITERS=53 if the log shows that 106 do not fit: a call cut short writes no table).
 #   3. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism contactpool
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"
