@@ -22,16 +22,18 @@ comparison is between *behaviours*, not between a trained and an untrained estim
 
 from __future__ import annotations
 
+import copy
 import csv
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from activeid import keys
+from activeid.checkpoint import StopRequest, load_checkpoint, save_checkpoint
 from activeid.descriptions import GENERAL_SLICES, GENERAL_UNITS, JOINT_SLICES, JOINT_UNITS
 from activeid.training import (
     INFERENCE_BATCH,
@@ -141,26 +143,78 @@ def _with_envs(cfg: DictConfig, num_envs: int) -> DictConfig:
 
 
 def train_baseline(
-    cfg: DictConfig, method: str, progress: Literal["bar", "lines"] | None = None
-) -> ActiveIdTrainer:
-    """A fresh identifier trained on data from a passive excitation (identifier-only PPO loop);
-    ``progress``: a progress bar, a line per iteration (for log files), or nothing."""
+    cfg: DictConfig,
+    method: str,
+    progress: Literal["bar", "lines"] | None = None,
+    checkpoint: Path | None = None,
+    stop: StopRequest | None = None,
+) -> ActiveIdTrainer | None:
+    """A fresh identifier trained on data from a passive excitation (identifier-only PPO loop)
+    for ``cfg.eval.baseline_iterations`` iterations.
+
+    Args:
+        cfg: The evaluated run's configuration, with the ``eval`` overrides.
+        method: The passive excitation (``hold``, ``random`` or ``sine``).
+        progress: A progress bar, a line per iteration (for log files), or nothing.
+        checkpoint: Where to keep the training, so that a long budget survives a stop: written
+            atomically every ``checkpoint.every`` iterations and at the end, and resumed exactly
+            when the file holds this method's training under the same configuration and at most
+            the budget's iterations (``eval.baseline_iterations`` may have grown); any other file
+            there is replaced.
+        stop: A :class:`~activeid.checkpoint.StopRequest`: a requested stop ends the training
+            after the current iteration, with ``checkpoint`` written.
+
+    Returns:
+        The trainer, or ``None`` when ``stop`` ended the training before its budget.
+    """
+    budget = cfg.eval.baseline_iterations
     trainer = ActiveIdTrainer(cfg, actions=method)
+    if checkpoint is not None and checkpoint.exists():
+        state = load_checkpoint(checkpoint)
+        if _continues(state, trainer, budget):
+            trainer.load_state_dict(state)
+            print(f"  {method}: resumed from {checkpoint} at iteration {trainer.iteration}")
     bar = tqdm(
-        range(cfg.eval.baseline_iterations),
+        total=budget,
+        initial=trainer.iteration,
         desc=f"{method} baseline",
         unit="iteration",
         disable=progress != "bar",
         dynamic_ncols=True,
     )
-    for _ in bar:
+    trained = False
+    while trainer.iteration < budget and not (stop is not None and stop.requested):
         metrics = trainer.iteration_step()
+        trained = True
         errors = {k: f"{metrics[k]:.4f}" for k in ("mse_joint", "mse_general")}
+        bar.update()
         bar.set_postfix(errors)
         if progress == "lines":
             listed = " ".join(f"{k}={v}" for k, v in errors.items())
             print(f"  {method} iteration {trainer.iteration}: {listed}")
-    return trainer
+        if checkpoint is not None and trainer.iteration % cfg.checkpoint.every == 0:
+            save_checkpoint(checkpoint, trainer.state_dict())
+    bar.close()
+    if checkpoint is not None and trained:
+        save_checkpoint(checkpoint, trainer.state_dict())
+    return trainer if trainer.iteration >= budget else None
+
+
+def _continues(state: dict, trainer: ActiveIdTrainer, budget: int) -> bool:
+    """Whether a baseline checkpoint holds ``trainer``'s training (same excitation, the same
+    configuration but for the budget) and no more iterations than ``budget``."""
+
+    def without_budget(config: dict) -> dict:
+        config = copy.deepcopy(config)
+        config.get("eval", {}).pop("baseline_iterations", None)
+        return config
+
+    mine = OmegaConf.to_container(trainer.cfg, resolve=True)
+    return (
+        state.get("actions") == trainer.actions
+        and int(state.get("iteration", budget + 1)) <= budget
+        and without_budget(state.get("config", {})) == without_budget(mine)
+    )
 
 
 def write_report(

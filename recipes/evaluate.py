@@ -7,18 +7,33 @@ Uses the configuration saved in the checkpoint; ``key=value`` items override it 
 ``device``). Prints a table (final error per robot and parameter, active vs hold / random / sine)
 and writes ``table.txt``, ``final_errors.csv`` (all fields), ``errors_over_time.csv`` and
 ``identification_errors.png`` into ``out`` (default: beside the checkpoint, ``eval/``).
+
+Each baseline's identifier training is kept in ``out/baselines/<method>.pt`` (every
+``checkpoint.every`` iterations and at its end): SIGINT/SIGTERM stop it after the current
+iteration (exit status 130/143), and the same command resumes it exactly, also with a larger
+``eval.baseline_iterations``; a finished one is not trained again.
 """
 
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from pathlib import Path
 
-from activeid.checkpoint import load_run_checkpoint
+from omegaconf import DictConfig
+
+from activeid.checkpoint import StopRequest, load_run_checkpoint
 from activeid.cli import one_line_warnings
 from activeid.config import ConfigError, saved_cfg
-from activeid.evaluation import METHODS, evaluate_method, train_baseline, write_figure, write_report
+from activeid.evaluation import (
+    METHODS,
+    EvalResult,
+    evaluate_method,
+    train_baseline,
+    write_figure,
+    write_report,
+)
 from activeid.training import ActiveIdTrainer, release_memory
 
 
@@ -62,31 +77,58 @@ def main(argv: list[str]) -> int:
     }
     out = Path(extra.get("out", Path(extra["checkpoint"]).parent / "eval"))
     results = []
-    for method in methods:
-        if method == "active":
-            trainer = ActiveIdTrainer(cfg)
-            trainer.load_state_dict(state, networks_only=True)
-        else:
-            print(
-                f"training the {method} baseline's identifier "
-                f"({cfg.eval.baseline_iterations} iterations)"
-            )
-            progress = "bar" if cfg.logger.progress_bar else "lines"
-            trainer = train_baseline(cfg, method, progress=progress)
-        envs = cfg.eval.num_embodiments * len(cfg.robots)
-        print(f"evaluating {method}: one {cfg.env.episode_length_s:g} s episode of {envs} envs")
-        start = time.perf_counter()
-        results.append(evaluate_method(trainer, cfg, method, progress=cfg.logger.progress_bar))
-        del trainer
-        release_memory(cfg.device)  # its envs and graphs, before the next method's are built
-        print(f"evaluated {method} ({time.perf_counter() - start:.0f} s)")
+    with StopRequest() as stop:
+        for method in methods:
+            trainer = _identifier_of(method, cfg, state, out, stop)
+            if trainer is None:
+                print(
+                    f"stopped while training the {method} baseline: its training is kept in "
+                    f"{_baseline_checkpoint(out, method)}; the same command continues it",
+                    file=sys.stderr,
+                )
+                return 128 + (stop.signal or signal.SIGTERM)
+            results.append(_evaluated(trainer, cfg, method))
     table = write_report(results, out, budget)
+
     print(table, flush=True)
     write_figure(results, out / "identification_errors.png")
     print(
         f"wrote {out}/table.txt, final_errors.csv, errors_over_time.csv, identification_errors.png"
     )
     return 0
+
+
+def _baseline_checkpoint(out: Path, method: str) -> Path:
+    return out / "baselines" / f"{method}.pt"
+
+
+def _identifier_of(
+    method: str, cfg: DictConfig, state: dict, out: Path, stop: StopRequest
+) -> ActiveIdTrainer | None:
+    """The trainer whose identifier ``method`` is evaluated with: the checkpoint's networks for
+    ``active``; for a baseline, its own identifier trained (or resumed: ``out/baselines/``)
+    for ``eval.baseline_iterations``; ``None`` when a stop was requested during that training."""
+    if method == "active":
+        trainer = ActiveIdTrainer(cfg)
+        trainer.load_state_dict(state, networks_only=True)
+        return trainer
+    budget = cfg.eval.baseline_iterations
+    print(f"training the {method} baseline's identifier ({budget} iterations)")
+    progress = "bar" if cfg.logger.progress_bar else "lines"
+    path = _baseline_checkpoint(out, method)
+    return train_baseline(cfg, method, progress=progress, checkpoint=path, stop=stop)
+
+
+def _evaluated(trainer: ActiveIdTrainer, cfg: DictConfig, method: str) -> EvalResult:
+    """``method``'s errors on the held-out embodiments; frees the trainer's device memory."""
+    envs = cfg.eval.num_embodiments * len(cfg.robots)
+    print(f"evaluating {method}: one {cfg.env.episode_length_s:g} s episode of {envs} envs")
+    start = time.perf_counter()
+    result = evaluate_method(trainer, cfg, method, progress=cfg.logger.progress_bar)
+    del trainer
+    release_memory(cfg.device)  # its envs and graphs, before the next method's are built
+    print(f"evaluated {method} ({time.perf_counter() - start:.0f} s)")
+    return result
 
 
 if __name__ == "__main__":

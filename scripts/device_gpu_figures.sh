@@ -120,10 +120,11 @@
 #      RESUME=/tmp/runs/gpu/weights.pt TRAIN_S=520 EVAL_S=0 bash scripts/device_train_eval.sh (later calls on the same
 #      machine: RESUME=/tmp/runs/gpu/checkpoint.pt); keep the last call's weights.pt in .long_run/ under a new name
 #      (~30 M steps per 9-minute call).
-#   2. An evaluation at equal identifier budget, one baseline per call (a baseline's identifier-only iteration is not
-#      timed yet; 106 of them are estimated at 7-15 min): TRAIN_S=0 CHECKPOINT=.long_run/weights_it106_55.6M.pt
-#      BASELINE_ITERS=0 EVAL_EXTRA=methods=active,random EVAL_S=520 bash scripts/device_train_eval.sh
-#      (BASELINE_ITERS=53 if the log shows that 106 do not fit: a call cut short writes no table).
+#   2. An evaluation at equal identifier budget (a baseline's identifier-only iteration is not timed yet; 106 of them
+#      are estimated at 7-15 min): TRAIN_S=0 CHECKPOINT=.long_run/weights_it106_55.6M.pt BASELINE_ITERS=0
+#      EVAL_EXTRA=methods=active,random EVAL_S=520 bash scripts/device_train_eval.sh; cut at its limit, evaluate.py
+#      keeps the baseline's training in /tmp/eval/baselines (SIGTERM: written at the iteration's end), and the same
+#      command in the next call on the same machine continues it.
 #   3. GRU_BACKENDS="pad scan" bash scripts/device_gpu_figures.sh gru determinism contactpool
 . scripts/device_prelude.sh
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$O/card.txt"

@@ -24,8 +24,10 @@ fi
 if [ "$EVAL_S" = 0 ]; then  # train only (timeout 0 would mean no limit): evaluate in a later call
   tail -n 30 "$O/train_run.txt"; exit 0
 fi
-rm -rf /tmp/eval  # a warm machine's earlier outputs must not come back as this call's
+# A warm machine's earlier outputs must not come back as this call's; the baselines' identifier trainings
+# (/tmp/eval/baselines, kept by evaluate.py) stay, so that the same command in the next call continues them.
+find /tmp/eval -mindepth 1 -maxdepth 1 ! -name baselines -exec rm -rf {} + 2>/dev/null
 timeout -k 30 -s TERM "$EVAL_S" python3 recipes/evaluate.py checkpoint="${CHECKPOINT:-/tmp/runs/gpu/checkpoint.pt}" out=/tmp/eval \
   eval.num_embodiments=16 eval.baseline_iterations=${BASELINE_ITERS:-2} compile=false ${EVAL_EXTRA:-} 2>&1 | quiet > "$O/eval.txt"
-[ -d /tmp/eval ] && tar -C /tmp -czf "$O/eval_files.tgz" eval
+[ -f /tmp/eval/table.txt ] && tar -C /tmp -czf "$O/eval_files.tgz" --exclude=eval/baselines eval
 tail -n 30 $(ls "$O/train_run.txt" 2>/dev/null) "$O/eval.txt"

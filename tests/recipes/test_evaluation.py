@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import csv
 import math
+import os
+import signal
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
@@ -13,7 +15,7 @@ import pytest
 import torch
 
 from activeid import evaluation, keys
-from activeid.checkpoint import save_checkpoint
+from activeid.checkpoint import StopRequest, load_checkpoint, save_checkpoint
 from activeid.config import load_cfg
 from activeid.descriptions import GENERAL_SLICES, JOINT_SLICES
 from activeid.evaluation import EvalResult, write_report
@@ -177,9 +179,9 @@ def test_evaluate_refuses_the_training_seed_and_gives_baselines_the_active_budge
         assert len(lines) == 1 and message in lines[0], lines
     budgets, train_baseline = [], evaluate_script.train_baseline
 
-    def recording_budget(c, method: str, progress: str | None = None) -> ActiveIdTrainer:  # noqa: ANN001
+    def recording_budget(c, method: str, **kwargs) -> ActiveIdTrainer:  # noqa: ANN001, ANN003
         budgets.append(c.eval.baseline_iterations)
-        return train_baseline(c, method, progress)
+        return train_baseline(c, method, **kwargs)
 
     monkeypatch.setattr(evaluate_script, "train_baseline", recording_budget)
     out = tmp_path / "eval"
@@ -187,3 +189,98 @@ def test_evaluate_refuses_the_training_seed_and_gives_baselines_the_active_budge
     assert evaluate_script.main([*args, "eval.baseline_iterations=0", "eval.seed=4"]) == 0
     assert budgets == [2]
     assert "hold" in (out / "table.txt").read_text()
+
+
+def _identifier_weights(trainer: ActiveIdTrainer) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in trainer.identifier.state_dict().items()}
+
+
+def test_a_stopped_baseline_training_resumes_exactly(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, small_networks: list[str]
+) -> None:
+    """A stop after the first of two iterations leaves the training in its checkpoint and returns
+    nothing; the same call then resumes at iteration 1 and ends with the identifier that two
+    uninterrupted iterations give, bit for bit (random actions: the env's generator resumes
+    too). A checkpoint of another excitation is not resumed but replaced."""
+    cfg = load_cfg(
+        CONFIG, [*TINY, *small_networks, "eval.baseline_iterations=2", "checkpoint.every=1"]
+    )
+    whole = _identifier_weights(evaluation.train_baseline(cfg, "random"))
+
+    path = tmp_path / "baselines" / "random.pt"
+    stop = StopRequest()
+    step = ActiveIdTrainer.iteration_step
+
+    def step_then_stop(self: ActiveIdTrainer) -> dict[str, float]:
+        metrics = step(self)
+        stop.requested = True
+        return metrics
+
+    monkeypatch.setattr(ActiveIdTrainer, "iteration_step", step_then_stop)
+    assert evaluation.train_baseline(cfg, "random", checkpoint=path, stop=stop) is None
+    assert load_checkpoint(path)["iteration"] == 1
+    monkeypatch.undo()
+
+    steps = []
+
+    def counted_step(self: ActiveIdTrainer) -> dict[str, float]:
+        steps.append(self.iteration)
+        return step(self)
+
+    monkeypatch.setattr(ActiveIdTrainer, "iteration_step", counted_step)
+    resumed = evaluation.train_baseline(cfg, "random", checkpoint=path, stop=StopRequest())
+    assert resumed is not None and resumed.iteration == 2
+    assert steps == [1], "one iteration, from the checkpoint's, not two from the start"
+    for name, value in _identifier_weights(resumed).items():
+        torch.testing.assert_close(value, whole[name], rtol=0, atol=0, msg=name)
+    assert load_checkpoint(path)["iteration"] == 2
+
+    steps.clear()
+    hold = evaluation.train_baseline(cfg, "hold", checkpoint=path)
+    assert hold is not None and hold.iteration == 2 and steps == [0, 1]
+    saved = load_checkpoint(path)
+    assert saved["actions"] == "hold" and saved["iteration"] == 2
+
+
+def test_evaluate_stops_on_sigterm_and_the_same_command_continues(
+    evaluate_script: ModuleType,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    small_networks: list[str],
+    capsys: pytest.CaptureFixture,
+) -> None:
+    """SIGTERM during a baseline's training: exit status 143, its iteration kept, no table; the
+    same command resumes that training (not from the start) and writes the table."""
+    cfg = load_cfg(CONFIG, [*TINY, *small_networks, "seed=3"])
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, ActiveIdTrainer(cfg).state_dict())
+    out = tmp_path / "eval"
+    args = [
+        f"checkpoint={path}",
+        f"out={out}",
+        "methods=active,sine",
+        "eval.num_embodiments=1",
+        "eval.seed=4",
+        "eval.baseline_iterations=2",
+        "checkpoint.every=1",
+        "env.episode_length_s=0.2",
+    ]
+    step = ActiveIdTrainer.iteration_step
+
+    def step_then_signal(self: ActiveIdTrainer) -> dict[str, float]:
+        metrics = step(self)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return metrics
+
+    monkeypatch.setattr(ActiveIdTrainer, "iteration_step", step_then_signal)
+    assert evaluate_script.main(args) == 128 + signal.SIGTERM
+    assert "the same command continues it" in capsys.readouterr().err
+    assert load_checkpoint(out / "baselines" / "sine.pt")["iteration"] == 1
+    assert not (out / "table.txt").exists()
+    monkeypatch.undo()
+
+    assert evaluate_script.main(args) == 0
+    printed = capsys.readouterr().out
+    assert "resumed from" in printed and "at iteration 1" in printed
+    assert "sine iteration 2" in printed and "sine iteration 1:" not in printed
+    assert "sine" in (out / "table.txt").read_text()
