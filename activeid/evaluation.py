@@ -22,18 +22,18 @@ comparison is between *behaviours*, not between a trained and an untrained estim
 
 from __future__ import annotations
 
-import copy
 import csv
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tqdm import tqdm
 
 from activeid import keys
 from activeid.checkpoint import StopRequest, load_checkpoint, save_checkpoint
+from activeid.config import changed_keys
 from activeid.descriptions import GENERAL_SLICES, GENERAL_UNITS, JOINT_SLICES, JOINT_UNITS
 from activeid.training import (
     INFERENCE_BATCH,
@@ -158,9 +158,10 @@ def train_baseline(
         progress: A progress bar, a line per iteration (for log files), or nothing.
         checkpoint: Where to keep the training, so that a long budget survives a stop: written
             atomically every ``checkpoint.every`` iterations and at the end, and resumed exactly
-            when the file holds this method's training under the same configuration and at most
-            the budget's iterations (``eval.baseline_iterations`` may have grown); any other file
-            there is replaced.
+            when the file holds this method's training under the same configuration (folders,
+            logging, checkpointing and the evaluation's own keys aside) and at most the budget's
+            iterations (``eval.baseline_iterations`` may have grown). A file that cannot be
+            resumed is moved to ``<name>.replaced``, with the reason printed.
         stop: A :class:`~activeid.checkpoint.StopRequest`: a requested stop ends the training
             after the current iteration, with ``checkpoint`` written.
 
@@ -170,10 +171,17 @@ def train_baseline(
     budget = cfg.eval.baseline_iterations
     trainer = ActiveIdTrainer(cfg, actions=method)
     if checkpoint is not None and checkpoint.exists():
-        state = load_checkpoint(checkpoint)
-        if _continues(state, trainer, budget):
+        try:
+            state = load_checkpoint(checkpoint)
+            why = _why_not_resumed(state, trainer, budget)
+        except (ValueError, FileNotFoundError) as err:
+            why = str(err)
+        if why is None:
             trainer.load_state_dict(state)
             print(f"  {method}: resumed from {checkpoint} at iteration {trainer.iteration}")
+        else:
+            kept = checkpoint.replace(checkpoint.with_name(checkpoint.name + ".replaced"))
+            print(f"  {method}: not resuming {checkpoint} ({why}); moved to {kept}")
     bar = tqdm(
         total=budget,
         initial=trainer.iteration,
@@ -182,10 +190,9 @@ def train_baseline(
         disable=progress != "bar",
         dynamic_ncols=True,
     )
-    trained = False
+    saved = trainer.iteration  # the iteration the checkpoint file holds, if any
     while trainer.iteration < budget and not (stop is not None and stop.requested):
         metrics = trainer.iteration_step()
-        trained = True
         errors = {k: f"{metrics[k]:.4f}" for k in ("mse_joint", "mse_general")}
         bar.update()
         bar.set_postfix(errors)
@@ -194,27 +201,34 @@ def train_baseline(
             print(f"  {method} iteration {trainer.iteration}: {listed}")
         if checkpoint is not None and trainer.iteration % cfg.checkpoint.every == 0:
             save_checkpoint(checkpoint, trainer.state_dict())
+            saved = trainer.iteration
     bar.close()
-    if checkpoint is not None and trained:
+    if checkpoint is not None and saved != trainer.iteration:
         save_checkpoint(checkpoint, trainer.state_dict())
     return trainer if trainer.iteration >= budget else None
 
 
-def _continues(state: dict, trainer: ActiveIdTrainer, budget: int) -> bool:
-    """Whether a baseline checkpoint holds ``trainer``'s training (same excitation, the same
-    configuration but for the budget) and no more iterations than ``budget``."""
-
-    def without_budget(config: dict) -> dict:
-        config = copy.deepcopy(config)
-        config.get("eval", {}).pop("baseline_iterations", None)
-        return config
-
-    mine = OmegaConf.to_container(trainer.cfg, resolve=True)
-    return (
-        state.get("actions") == trainer.actions
-        and int(state.get("iteration", budget + 1)) <= budget
-        and without_budget(state.get("config", {})) == without_budget(mine)
-    )
+def _why_not_resumed(state: dict, trainer: ActiveIdTrainer, budget: int) -> str | None:
+    """Why a baseline checkpoint does not continue ``trainer``'s training (``None``: it does):
+    another excitation, more iterations than ``budget``, or a setting that changes the training
+    (:func:`~activeid.config.changed_keys`, plus the sine baseline's frequency)."""
+    if state.get("actions") != trainer.actions:
+        return f"it holds the {state.get('actions')} baseline's training"
+    if int(state.get("iteration", 0)) > budget:
+        return (
+            f"it holds {int(state['iteration'])} iterations, more than "
+            f"eval.baseline_iterations={budget}"
+        )
+    saved = state.get("config", {})
+    changes = [
+        c
+        for c in changed_keys(saved, trainer.cfg)
+        if not c.startswith("collector.run_iterations ")  # chunking, not what is trained
+    ]
+    sine = saved.get("eval", {}).get("sine_frequency_hz")
+    if sine != trainer.cfg.eval.sine_frequency_hz:
+        changes.append(f"eval.sine_frequency_hz ({sine} -> {trainer.cfg.eval.sine_frequency_hz})")
+    return f"settings differ: {', '.join(changes)}" if changes else None
 
 
 def write_report(

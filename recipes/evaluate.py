@@ -11,7 +11,8 @@ and writes ``table.txt``, ``final_errors.csv`` (all fields), ``errors_over_time.
 Each baseline's identifier training is kept in ``out/baselines/<method>.pt`` (every
 ``checkpoint.every`` iterations and at its end): SIGINT/SIGTERM stop it after the current
 iteration (exit status 130/143), and the same command resumes it exactly, also with a larger
-``eval.baseline_iterations``; a finished one is not trained again.
+``eval.baseline_iterations``; a finished one is not trained again, and one of another budget or
+training setting is moved to ``<method>.pt.replaced``.
 """
 
 from __future__ import annotations
@@ -79,11 +80,14 @@ def main(argv: list[str]) -> int:
     results = []
     with StopRequest() as stop:
         for method in methods:
-            trainer = _identifier_of(method, cfg, state, out, stop)
+            started = not stop.requested  # a stop during the previous method's evaluation
+            trainer = _identifier_of(method, cfg, state, out, stop) if started else None
             if trainer is None:
+                where = "while training the identifier of" if started else "before"
                 print(
-                    f"stopped while training the {method} baseline: its training is kept in "
-                    f"{_baseline_checkpoint(out, method)}; the same command continues it",
+                    f"stopped ({(stop.signal or signal.SIGTERM).name}) {where} the {method} "
+                    f"method, no table written; the baselines' trainings are kept in "
+                    f"{out / 'baselines'}: the same command continues",
                     file=sys.stderr,
                 )
                 return 128 + (stop.signal or signal.SIGTERM)
@@ -96,10 +100,6 @@ def main(argv: list[str]) -> int:
         f"wrote {out}/table.txt, final_errors.csv, errors_over_time.csv, identification_errors.png"
     )
     return 0
-
-
-def _baseline_checkpoint(out: Path, method: str) -> Path:
-    return out / "baselines" / f"{method}.pt"
 
 
 def _identifier_of(
@@ -115,7 +115,7 @@ def _identifier_of(
     budget = cfg.eval.baseline_iterations
     print(f"training the {method} baseline's identifier ({budget} iterations)")
     progress = "bar" if cfg.logger.progress_bar else "lines"
-    path = _baseline_checkpoint(out, method)
+    path = out / "baselines" / f"{method}.pt"
     return train_baseline(cfg, method, progress=progress, checkpoint=path, stop=stop)
 
 

@@ -195,16 +195,35 @@ def _identifier_weights(trainer: ActiveIdTrainer) -> dict[str, torch.Tensor]:
     return {k: v.clone() for k, v in trainer.identifier.state_dict().items()}
 
 
+@pytest.fixture
+def counted_steps(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The iteration at which each ``ActiveIdTrainer.iteration_step`` call starts, from now on."""
+    steps: list[int] = []
+    step = ActiveIdTrainer.iteration_step
+
+    def counted_step(self: ActiveIdTrainer) -> dict[str, float]:
+        steps.append(self.iteration)
+        return step(self)
+
+    monkeypatch.setattr(ActiveIdTrainer, "iteration_step", counted_step)
+    return steps
+
+
+#: Baselines of 2 iterations in a run of 4 (the annealed learning rate is not 0 at the second).
+TWO_OF_FOUR = ["collector.total_frames=64", "eval.baseline_iterations=2", "checkpoint.every=1"]
+
+
 def test_a_stopped_baseline_training_resumes_exactly(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, small_networks: list[str]
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    small_networks: list[str],
+    request: pytest.FixtureRequest,
 ) -> None:
     """A stop after the first of two iterations leaves the training in its checkpoint and returns
     nothing; the same call then resumes at iteration 1 and ends with the identifier that two
     uninterrupted iterations give, bit for bit (random actions: the env's generator resumes
     too). A checkpoint of another excitation is not resumed but replaced."""
-    cfg = load_cfg(
-        CONFIG, [*TINY, *small_networks, "eval.baseline_iterations=2", "checkpoint.every=1"]
-    )
+    cfg = load_cfg(CONFIG, [*TINY, *small_networks, *TWO_OF_FOUR])
     whole = _identifier_weights(evaluation.train_baseline(cfg, "random"))
 
     path = tmp_path / "baselines" / "random.pt"
@@ -218,16 +237,14 @@ def test_a_stopped_baseline_training_resumes_exactly(
 
     monkeypatch.setattr(ActiveIdTrainer, "iteration_step", step_then_stop)
     assert evaluation.train_baseline(cfg, "random", checkpoint=path, stop=stop) is None
-    assert load_checkpoint(path)["iteration"] == 1
+    halfway = load_checkpoint(path)
+    assert halfway["iteration"] == 1
+    assert any(
+        not torch.equal(value, whole[name]) for name, value in halfway["identifier"].items()
+    ), "the second iteration changes the identifier: the comparison below can fail"
     monkeypatch.undo()
 
-    steps = []
-
-    def counted_step(self: ActiveIdTrainer) -> dict[str, float]:
-        steps.append(self.iteration)
-        return step(self)
-
-    monkeypatch.setattr(ActiveIdTrainer, "iteration_step", counted_step)
+    steps = request.getfixturevalue("counted_steps")
     resumed = evaluation.train_baseline(cfg, "random", checkpoint=path, stop=StopRequest())
     assert resumed is not None and resumed.iteration == 2
     assert steps == [1], "one iteration, from the checkpoint's, not two from the start"
@@ -274,7 +291,7 @@ def test_evaluate_stops_on_sigterm_and_the_same_command_continues(
 
     monkeypatch.setattr(ActiveIdTrainer, "iteration_step", step_then_signal)
     assert evaluate_script.main(args) == 128 + signal.SIGTERM
-    assert "the same command continues it" in capsys.readouterr().err
+    assert "while training the identifier of the sine method" in capsys.readouterr().err
     assert load_checkpoint(out / "baselines" / "sine.pt")["iteration"] == 1
     assert not (out / "table.txt").exists()
     monkeypatch.undo()
@@ -284,3 +301,71 @@ def test_evaluate_stops_on_sigterm_and_the_same_command_continues(
     assert "resumed from" in printed and "at iteration 1" in printed
     assert "sine iteration 2" in printed and "sine iteration 1:" not in printed
     assert "sine" in (out / "table.txt").read_text()
+
+
+def test_a_baseline_checkpoint_is_resumed_only_for_the_same_training(
+    tmp_path: Path,
+    small_networks: list[str],
+    capsys: pytest.CaptureFixture,
+    request: pytest.FixtureRequest,
+) -> None:
+    """The training is written at its end; a finished one is neither trained nor written again
+    (folders, logging and the evaluation's own keys do not matter); a smaller budget or a
+    training setting that differs is not resumed: the old file is moved aside, with the reason
+    printed."""
+    base = [*TINY, *small_networks, *TWO_OF_FOUR]
+    path = tmp_path / "hold.pt"
+    evaluation.train_baseline(
+        load_cfg(CONFIG, [*base, "checkpoint.every=5"]), "hold", checkpoint=path
+    )
+    assert load_checkpoint(path)["iteration"] == 2, "written at the end, not only every 5"
+    written = path.stat().st_mtime_ns
+    steps = request.getfixturevalue("counted_steps")
+    bookkeeping = ["logger.exp_name=elsewhere", "eval.seed=99", "checkpoint.every=1"]
+    again = evaluation.train_baseline(
+        load_cfg(CONFIG, [*base, *bookkeeping]), "hold", checkpoint=path
+    )
+    assert again is not None and again.iteration == 2 and steps == []
+    assert path.stat().st_mtime_ns == written
+    capsys.readouterr()
+
+    for item, reason in [
+        ("eval.baseline_iterations=1", "more than eval.baseline_iterations=1"),
+        ("loss.clip_epsilon=0.3", "loss.clip_epsilon (0.1 -> 0.3)"),
+    ]:
+        steps.clear()
+        trainer = evaluation.train_baseline(
+            load_cfg(CONFIG, [*base, item]), "hold", checkpoint=path
+        )
+        printed = capsys.readouterr().out
+        assert "not resuming" in printed and reason in printed, printed
+        assert steps[0] == 0, "trained from the start"
+        assert load_checkpoint(path)["iteration"] == trainer.iteration
+        assert (tmp_path / "hold.pt.replaced").exists()
+
+
+def test_a_stop_during_an_evaluation_ends_before_the_next_method(
+    evaluate_script: ModuleType,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    small_networks: list[str],
+    capsys: pytest.CaptureFixture,
+) -> None:
+    """SIGTERM while the active method is evaluated: that evaluation ends, the next method's
+    identifier does not start training, exit status 143, no table."""
+    cfg = load_cfg(CONFIG, [*TINY, *small_networks, "seed=3"])
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, ActiveIdTrainer(cfg).state_dict())
+    out = tmp_path / "eval"
+    evaluate = evaluate_script.evaluate_method
+
+    def evaluate_then_signal(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        os.kill(os.getpid(), signal.SIGTERM)
+        return evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate_script, "evaluate_method", evaluate_then_signal)
+    args = [f"checkpoint={path}", f"out={out}", "methods=active,hold", "eval.seed=4"]
+    status = evaluate_script.main([*args, "eval.num_embodiments=1", "env.episode_length_s=0.2"])
+    assert status == 128 + signal.SIGTERM
+    assert "before the hold method" in capsys.readouterr().err
+    assert not (out / "baselines" / "hold.pt").exists() and not (out / "table.txt").exists()
