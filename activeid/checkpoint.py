@@ -139,6 +139,13 @@ class StopRequest:
         self.signal = signal.Signals(signum)
         print(f"\nreceived {self.signal.name}: finishing this iteration, writing a checkpoint")
 
+    @property
+    def exit_status(self) -> int:
+        """128 + the signal's number, as a shell reports a process that signal ended (SIGTERM's
+        when the stop came from another rank), so that a job script can tell "resume me" from
+        "done"."""
+        return 128 + (self.signal or signal.SIGTERM)
+
     def __enter__(self) -> StopRequest:
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._previous[sig] = signal.signal(sig, self._handle)

@@ -17,7 +17,6 @@ training setting is moved to ``<method>.pt.replaced``.
 
 from __future__ import annotations
 
-import signal
 import sys
 import time
 from pathlib import Path
@@ -85,12 +84,12 @@ def main(argv: list[str]) -> int:
             if trainer is None:
                 where = "while training the identifier of" if started else "before"
                 print(
-                    f"stopped ({(stop.signal or signal.SIGTERM).name}) {where} the {method} "
+                    f"stopped ({stop.signal.name}) {where} the {method} "
                     f"method, no table written; the baselines' trainings are kept in "
                     f"{out / 'baselines'}: the same command continues",
                     file=sys.stderr,
                 )
-                return 128 + (stop.signal or signal.SIGTERM)
+                return stop.exit_status
             results.append(_evaluated(trainer, cfg, method))
     table = write_report(results, out, budget)
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import signal
 import sys
 import tempfile
 from pathlib import Path
@@ -378,11 +377,10 @@ def train(cfg: DictConfig, trainer: ActiveIdTrainer) -> int:
         # leave the exit status to rank 0.
         distributed.barrier()
         return 0
-    # Stopped by a signal (here or on another rank): 128 + its number, as a shell reports a
-    # process the signal ended, so that a job script can tell "resume me" from "done".
+    # Stopped by a signal (here or on another rank): the shell's status for it.
     status = 0
     if trainer.iteration < last:
-        status = 128 + (stop.signal or signal.SIGTERM)
+        status = stop.exit_status
     if first_metrics is not None:
         print("            " + "  ".join(f"{k:>12}" for k in SUMMARY))
         print("first iter  " + "  ".join(f"{first_metrics[k]:12.4g}" for k in SUMMARY))

@@ -145,6 +145,13 @@ def test_the_sine_chirp_sweeps_from_a_fifth_to_twice_its_base_frequency() -> Non
     assert float(chirp_phase(torch.zeros(()), base_hz, duration)) == 0.0
 
 
+def _saved_run(tmp_path: Path, small_networks: list[str], iteration: int = 0) -> Path:
+    """A checkpoint of a tiny run (training seed 3) at ``iteration``, for ``evaluate.py``."""
+    trainer = ActiveIdTrainer(load_cfg(CONFIG, [*TINY, *small_networks, "seed=3"]))
+    trainer.iteration = iteration
+    return save_checkpoint(tmp_path / "checkpoint.pt", trainer.state_dict())
+
+
 @pytest.fixture
 def evaluate_script(load_recipe: Callable[[str], ModuleType]) -> ModuleType:
     return load_recipe("evaluate")
@@ -161,11 +168,7 @@ def test_evaluate_refuses_the_training_seed_and_gives_baselines_the_active_budge
     embodiments and sine frequency, and no negative baseline budget; with
     ``eval.baseline_iterations=0`` each baseline's identifier trains as many iterations as the
     checkpoint's."""
-    cfg = load_cfg(CONFIG, [*TINY, *small_networks, "seed=3"])
-    trainer = ActiveIdTrainer(cfg)
-    trainer.iteration = 2
-    path = tmp_path / "checkpoint.pt"
-    save_checkpoint(path, trainer.state_dict())
+    path = _saved_run(tmp_path, small_networks, iteration=2)
     assert evaluate_script.main([f"checkpoint={path}", "eval.seed=3"]) == 2
     # Values no evaluation can take stop it before any baseline trains, in one line.
     for item, message in [
@@ -268,9 +271,7 @@ def test_evaluate_stops_on_sigterm_and_the_same_command_continues(
 ) -> None:
     """SIGTERM during a baseline's training: exit status 143, its iteration kept, no table; the
     same command resumes that training (not from the start) and writes the table."""
-    cfg = load_cfg(CONFIG, [*TINY, *small_networks, "seed=3"])
-    path = tmp_path / "checkpoint.pt"
-    save_checkpoint(path, ActiveIdTrainer(cfg).state_dict())
+    path = _saved_run(tmp_path, small_networks)
     out = tmp_path / "eval"
     args = [
         f"checkpoint={path}",
@@ -353,9 +354,7 @@ def test_a_stop_during_an_evaluation_ends_before_the_next_method(
 ) -> None:
     """SIGTERM while the active method is evaluated: that evaluation ends, the next method's
     identifier does not start training, exit status 143, no table."""
-    cfg = load_cfg(CONFIG, [*TINY, *small_networks, "seed=3"])
-    path = tmp_path / "checkpoint.pt"
-    save_checkpoint(path, ActiveIdTrainer(cfg).state_dict())
+    path = _saved_run(tmp_path, small_networks)
     out = tmp_path / "eval"
     evaluate = evaluate_script.evaluate_method
 
